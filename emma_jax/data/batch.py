@@ -1,0 +1,280 @@
+"""The batch contract: what every producer of batches emits and every consumer reads.
+
+A batch is a dict of fixed-shape numpy arrays (fixed per `BatchShape`, so jit compiles once
+per bucket). Names are the model's keyword arguments plus training fields:
+
+| key | shape | dtype | padding |
+|---|---|---|---|
+| scene_features | (B, F, scene_features_dim) | float32 | 0 |
+| scene_coordinates | (B, F, 4) | float32 | 0 |
+| scene_frame_tokens | (B, F) | int32 | PAD_ID |
+| object_features | (B, N, object_features_dim) | float32 | 0 |
+| object_coordinates | (B, N, 4) | float32 | 0 |
+| object_frame_tokens | (B, N) | int32 | PAD_ID |
+| visual_token_ids | (B, N) | int32 | PAD_ID |
+| language_token_ids | (B, L) | int32 | PAD_ID |
+| attention_mask | (B, S) or (B, S, S) | int32 | 0 |
+| global_attention_mask | (B, S) | int32 | 0 |
+| decoder_input_ids | (B, T) | int32 | PAD_ID |
+| decoder_attention_mask | (B, T) | int32 | 0 |
+| labels | (B, T) | int32 | IGNORE_LABEL (-100) |
+| task_id | (B,) | int32 | -1 (a filler example with no labels) |
+| decoder_encoder_attention_mask | (B, T, S) | int32 | 0; only with 3-D (temporal) masks |
+
+Padding layout. S = F + N + L and the encoder sequence is the concatenation
+[scene block (F) | object block (N) | text block (L)], each block padded on its own right, as the
+original's collate pads each field to the batch maximum. Pads therefore sit *between* blocks,
+and the Longformer window (±window/2 positions) is measured over this padded index: the same
+example in a bucket with larger F or N sees a different neighbourhood, so buckets are chosen by
+frame count (N = F × objects-per-frame) to keep inter-block padding small.
+
+Masks, as the original builds them (reference §4): `attention_mask` is the concatenation of the
+scene, object and text masks (1 = real); `global_attention_mask` is 1 exactly on real text
+tokens. Targets are the tokenizer ids of `<s> … </s>`; `decoder_input_ids` is the target shifted
+right with `decoder_start_token_id` (2) in front, as `shift_right(labels)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from emma_jax import vocabulary
+
+IGNORE_LABEL = -100
+FILLER_TASK_ID = -1
+
+# Every task a batch can hold, in the order of `task_id`. Pretraining tasks first (paper §3),
+# then the Dialog-guided Task Completion tasks.
+TASK_NAMES: tuple[str, ...] = (
+    "mlm",
+    "itm",
+    "captioning",
+    "dense_captioning",
+    "visual_grounding",
+    "vqa",
+    "relation_detection",
+    "contextual_routing",
+    "action_execution",
+    "downstream_visual_grounding",
+)
+
+FLOAT_FIELDS = ("scene_features", "scene_coordinates", "object_features", "object_coordinates")
+MODEL_INPUT_FIELDS = (
+    "scene_features",
+    "scene_coordinates",
+    "scene_frame_tokens",
+    "object_features",
+    "object_coordinates",
+    "object_frame_tokens",
+    "visual_token_ids",
+    "language_token_ids",
+    "attention_mask",
+    "global_attention_mask",
+    "decoder_input_ids",
+    "decoder_attention_mask",
+    "decoder_encoder_attention_mask",
+)
+
+
+def task_id(name: str) -> int:
+    """The `task_id` of a task name."""
+    try:
+        return TASK_NAMES.index(name)
+    except ValueError:
+        raise ValueError(f"unknown task {name!r}; expected one of {TASK_NAMES}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchShape:
+    """Fixed array sizes of one bucket: examples, frames, objects, text and target tokens."""
+
+    batch_size: int
+    num_frames: int
+    num_objects: int
+    text_length: int
+    target_length: int
+
+    @property
+    def encoder_length(self) -> int:
+        return self.num_frames + self.num_objects + self.text_length
+
+
+@dataclasses.dataclass(frozen=True)
+class EncodedExample:
+    """One tokenized example before padding: the unit between task functions and `collate`.
+
+    Arrays are unpadded: f frames, n objects (all frames concatenated), l text and t target
+    tokens. `target_token_ids` holds `<s> … </s>`. Temporal ids (0 pad, -1 text/history,
+    k >= 1 future frame k) are set only for 3-D masks.
+    """
+
+    scene_features: np.ndarray  # (f, scene_dim) float32
+    scene_coordinates: np.ndarray  # (f, 4) float32
+    scene_frame_tokens: np.ndarray  # (f,) int
+    object_features: np.ndarray  # (n, object_dim) float32
+    object_coordinates: np.ndarray  # (n, 4) float32
+    object_frame_tokens: np.ndarray  # (n,) int
+    visual_token_ids: np.ndarray  # (n,) int
+    language_token_ids: np.ndarray  # (l,) int
+    target_token_ids: np.ndarray  # (t,) int
+    task: str
+    scene_temporal_ids: np.ndarray | None = None  # (f,) int
+    object_temporal_ids: np.ndarray | None = None  # (n,) int
+    target_temporal_ids: np.ndarray | None = None  # (t,) int
+
+    @property
+    def uses_temporal_masks(self) -> bool:
+        return self.scene_temporal_ids is not None
+
+
+def _pad_to(values: np.ndarray, length: int, pad_value, *, field: str, index: int) -> np.ndarray:
+    """Right-pad (or refuse to truncate) the first axis of one example's field."""
+    if len(values) > length:
+        raise ValueError(f"example {index}: {field} has {len(values)} entries, more than the bucket's {length}")
+    pad = [(0, length - len(values))] + [(0, 0)] * (values.ndim - 1)
+    return np.pad(values, pad, constant_values=pad_value)
+
+
+def temporal_attention_mask(query_ids: np.ndarray, key_ids: np.ndarray) -> np.ndarray:
+    """M[i, j] = 1 iff tid_j <= tid_i and both non-zero (reference §3.7)."""
+    allowed = (key_ids[None, :] <= query_ids[:, None]) & (query_ids[:, None] != 0) & (key_ids[None, :] != 0)
+    return allowed.astype(np.int32)
+
+
+def collate(
+    examples: Sequence[EncodedExample],
+    shape: BatchShape,
+    *,
+    decoder_start_token_id: int = vocabulary.EOS_ID,
+) -> dict[str, np.ndarray]:
+    """Pad `examples` into one batch of `shape`; missing rows become filler examples.
+
+    Filler rows have no real tokens, labels all IGNORE_LABEL and task_id FILLER_TASK_ID, so they
+    add nothing to the loss; they keep the batch size fixed at the end of an epoch.
+    """
+    if len(examples) > shape.batch_size:
+        raise ValueError(f"{len(examples)} examples do not fit a batch of {shape.batch_size}")
+    temporal = {ex.uses_temporal_masks for ex in examples}
+    if len(temporal) > 1:
+        raise ValueError("a batch mixes examples with and without temporal ids")
+    use_3d = temporal == {True}
+
+    rows = [_collate_row(ex, shape, i, decoder_start_token_id, use_3d) for i, ex in enumerate(examples)]
+    rows += [_filler_row(rows[0] if rows else None, shape, decoder_start_token_id, use_3d)] * (
+        shape.batch_size - len(rows)
+    )
+    return {key: np.stack([row[key] for row in rows]) for key in rows[0]}
+
+
+def _collate_row(ex: EncodedExample, shape: BatchShape, index: int, start_id: int, use_3d: bool) -> dict:
+    f, n, l, t = len(ex.scene_features), len(ex.object_features), len(ex.language_token_ids), len(ex.target_token_ids)
+    pad = vocabulary.PAD_ID
+    row = {
+        "scene_features": _pad_to(ex.scene_features.astype(np.float32), shape.num_frames, 0, field="scene_features", index=index),
+        "scene_coordinates": _pad_to(ex.scene_coordinates.astype(np.float32), shape.num_frames, 0, field="scene_coordinates", index=index),
+        "scene_frame_tokens": _pad_to(ex.scene_frame_tokens, shape.num_frames, pad, field="scene_frame_tokens", index=index),
+        "object_features": _pad_to(ex.object_features.astype(np.float32), shape.num_objects, 0, field="object_features", index=index),
+        "object_coordinates": _pad_to(ex.object_coordinates.astype(np.float32), shape.num_objects, 0, field="object_coordinates", index=index),
+        "object_frame_tokens": _pad_to(ex.object_frame_tokens, shape.num_objects, pad, field="object_frame_tokens", index=index),
+        "visual_token_ids": _pad_to(ex.visual_token_ids, shape.num_objects, pad, field="visual_token_ids", index=index),
+        "language_token_ids": _pad_to(ex.language_token_ids, shape.text_length, pad, field="language_token_ids", index=index),
+    }
+    scene_mask = _pad_to(np.ones(f, np.int32), shape.num_frames, 0, field="scene", index=index)
+    object_mask = _pad_to(np.ones(n, np.int32), shape.num_objects, 0, field="objects", index=index)
+    text_mask = _pad_to(np.ones(l, np.int32), shape.text_length, 0, field="text", index=index)
+    row["global_attention_mask"] = np.concatenate([np.zeros_like(scene_mask), np.zeros_like(object_mask), text_mask])
+
+    labels = _pad_to(ex.target_token_ids, shape.target_length, IGNORE_LABEL, field="target_token_ids", index=index)
+    decoder_input_ids = np.concatenate([[start_id], labels[:-1]])
+    row["labels"] = labels
+    row["decoder_input_ids"] = np.where(decoder_input_ids == IGNORE_LABEL, pad, decoder_input_ids)
+    row["decoder_attention_mask"] = _pad_to(np.ones(t, np.int32), shape.target_length, 0, field="target", index=index)
+    row["task_id"] = np.asarray(task_id(ex.task))
+
+    if use_3d:
+        encoder_ids = np.concatenate(
+            [
+                _pad_to(ex.scene_temporal_ids, shape.num_frames, 0, field="scene_temporal_ids", index=index),
+                _pad_to(ex.object_temporal_ids, shape.num_objects, 0, field="object_temporal_ids", index=index),
+                -text_mask,  # real text tokens have temporal id -1
+            ]
+        )
+        target_ids = _pad_to(ex.target_temporal_ids, shape.target_length, 0, field="target_temporal_ids", index=index)
+        row["attention_mask"] = temporal_attention_mask(encoder_ids, encoder_ids)
+        row["decoder_encoder_attention_mask"] = temporal_attention_mask(target_ids, encoder_ids)
+    else:
+        row["attention_mask"] = np.concatenate([scene_mask, object_mask, text_mask])
+    return {k: np.asarray(v, np.float32 if k in FLOAT_FIELDS else np.int32) for k, v in row.items()}
+
+
+def _filler_row(template: Mapping[str, np.ndarray] | None, shape: BatchShape, start_id: int, use_3d: bool) -> dict:
+    """A row with nothing real in it: zero masks, pad ids and ignored labels."""
+    if template is None:
+        raise ValueError("cannot collate an empty list of examples")
+    row = {}
+    for key, value in template.items():
+        if key in FLOAT_FIELDS or key.endswith("mask"):
+            row[key] = np.zeros_like(value)
+        elif key == "labels":
+            row[key] = np.full_like(value, IGNORE_LABEL)
+        elif key == "task_id":
+            row[key] = np.asarray(FILLER_TASK_ID, np.int32)
+        else:
+            row[key] = np.full_like(value, vocabulary.PAD_ID)
+    row["decoder_input_ids"][0] = start_id
+    return row
+
+
+def synthetic_examples(
+    num_examples: int,
+    shape: BatchShape,
+    *,
+    vocab_size: int = vocabulary.BASE_VOCAB_SIZE,
+    scene_features_dim: int = 1024,
+    object_features_dim: int = 2048,
+    objects_per_frame: int | None = None,
+    seed: int = 0,
+) -> list[EncodedExample]:
+    """Deterministic random examples that follow the contract (for tests and benchmarks)."""
+    rng = np.random.default_rng(seed)
+    per_frame = objects_per_frame or max(1, shape.num_objects // max(1, shape.num_frames))
+    examples = []
+    for i in range(num_examples):
+        f = int(rng.integers(1, shape.num_frames + 1))
+        n_per = [int(rng.integers(1, per_frame + 1)) for _ in range(f)]
+        while sum(n_per) > shape.num_objects:
+            n_per[int(np.argmax(n_per))] -= 1
+        n = sum(n_per)
+        boxes = np.sort(rng.uniform(0, 1, size=(n, 2, 2)), axis=1)  # (n, [min,max], [x,y])
+        examples.append(
+            EncodedExample(
+                scene_features=rng.uniform(0, 2, size=(f, scene_features_dim)).astype(np.float32),
+                scene_coordinates=np.tile(np.array([0, 0, 1, 1], np.float32), (f, 1)),
+                scene_frame_tokens=np.array([vocabulary.frame_token_id(k + 1) for k in range(f)]),
+                object_features=rng.uniform(0, 2, size=(n, object_features_dim)).astype(np.float32),
+                object_coordinates=boxes.reshape(n, 4).astype(np.float32),
+                object_frame_tokens=np.concatenate(
+                    [np.full(c, vocabulary.frame_token_id(k + 1)) for k, c in enumerate(n_per)]
+                ),
+                visual_token_ids=np.concatenate([vocabulary.FIRST_VIS_TOKEN_ID + np.arange(c) for c in n_per]),
+                language_token_ids=_random_sentence(rng, shape.text_length, vocab_size),
+                target_token_ids=_random_sentence(rng, shape.target_length, vocab_size),
+                task=TASK_NAMES[i % 7],
+            )
+        )
+    return examples
+
+
+def _random_sentence(rng: np.random.Generator, max_length: int, vocab_size: int) -> np.ndarray:
+    """`<s> w1 … wk </s>` with ordinary (non-special) token ids, 3 <= length <= max_length."""
+    length = int(rng.integers(min(3, max_length), max_length + 1))
+    words = rng.integers(vocabulary.NUM_SPECIAL_TOKENS, vocab_size, size=length - 2)
+    return np.concatenate([[vocabulary.BOS_ID], words, [vocabulary.EOS_ID]])
+
+
+def synthetic_batch(shape: BatchShape, *, seed: int = 0, **kwargs) -> dict[str, np.ndarray]:
+    """One collated batch of `synthetic_examples`."""
+    return collate(synthetic_examples(shape.batch_size, shape, seed=seed, **kwargs), shape)

@@ -1,0 +1,38 @@
+"""emma_jax: a JAX/Flax reimplementation of EMMA, the Embodied MultiModal Agent."""
+
+from setuptools import find_packages, setup
+
+INSTALL_REQUIRES = [
+    "jax>=0.6",
+    "flax>=0.10",
+    "optax>=0.2.4",
+    "orbax-checkpoint>=0.11",
+    "numpy>=1.26",
+    "absl-py>=2.1",
+    "ml-collections>=1.0",
+    "sentencepiece>=0.2",
+    "tensorflow-datasets>=4.9.8",
+    "array-record>=0.7",  # ArrayRecord files written and read by tensorflow-datasets.
+    "importlib_resources>=6",  # tensorflow-datasets needs it when TensorFlow is absent.
+    "grain>=0.2.10",  # deterministic, checkpointable iteration over ArrayRecord sources.
+    "tokenizers>=0.19",  # the released byte-level BPE vocabulary, encoded exactly.
+    "safetensors>=0.4",  # torch-free reading and writing of model.safetensors.
+    "tensorboardX>=2.6",  # TensorBoard event files without TensorFlow.
+    "pycocoevalcap>=1.2",  # the standard captioning BLEU-4 and CIDEr scorers.
+]
+
+EXTRAS_REQUIRE = {
+    "test": ["pytest>=8"],
+    # The converter's .bin / Lightning .ckpt paths; the exact pin avoids a multi-GB download.
+    "torch": ["torch==2.13.0"],
+}
+
+setup(
+    name="emma_jax",
+    version="0.1.0",
+    description="EMMA (Embodied MultiModal Agent) in JAX/Flax, with converters to the PyTorch original.",
+    packages=find_packages(include=["emma_jax", "emma_jax.*"]),
+    python_requires=">=3.10",
+    install_requires=INSTALL_REQUIRES,
+    extras_require=EXTRAS_REQUIRE,
+)
