@@ -1,0 +1,208 @@
+"""The EMMA (BART/LED) decoder: learned positions, causal self-attention, cross-attention.
+
+With `decode=True` the decoder runs incrementally on a `cache` collection: each self-attention
+keeps a key/value cache of `max_decode_length` positions, each cross-attention caches the
+projected encoder states on its first call, and the decoder keeps one `cache_index`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+from emma_jax.configs import EmmaConfig
+from emma_jax.model.attention import dot_product_attention
+from emma_jax.model.layers import (
+    EMBED,
+    POSITIONS,
+    ExampleDropout,
+    feed_forward,
+    head_projection,
+    layer_norm,
+    normal_init,
+    output_projection,
+)
+
+Dtype = Any
+
+
+class DecoderAttention(nn.Module):
+    """Multi-head attention with q/k/v/out projections named as in BART."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+    is_cross_attention: bool
+    decode: bool = False
+    max_decode_length: int | None = None
+
+    @nn.compact
+    def __call__(self, y: jax.Array, keys_from: jax.Array, allowed: jax.Array, cache_index: jax.Array | None) -> jax.Array:
+        cfg = self.config
+        kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype)
+        heads, head_dim = cfg.decoder_attention_heads, cfg.decoder_head_dim
+        project = lambda name, h: head_projection(heads, head_dim, name=name, **kw)(h)
+        query = project("q_proj", y) * head_dim**-0.5
+        if self.is_cross_attention:
+            key, value = self._cross_key_value(project, keys_from)
+        else:
+            key, value = project("k_proj", y), project("v_proj", y)
+            if self.decode:
+                key, value = self._append_to_cache(key, value, cache_index)
+        out = dot_product_attention(query, key, value, allowed)
+        return output_projection(cfg.d_model, name="out_proj", **kw)(out)
+
+    def _cross_key_value(self, project, encoder_states):
+        if not self.decode:
+            return project("k_proj", encoder_states), project("v_proj", encoder_states)
+        if not self.has_variable("cache", "cross_key"):
+            self.put_variable("cache", "cross_key", project("k_proj", encoder_states))
+            self.put_variable("cache", "cross_value", project("v_proj", encoder_states))
+        return self.get_variable("cache", "cross_key"), self.get_variable("cache", "cross_value")
+
+    def _append_to_cache(self, key, value, cache_index):
+        batch, _, heads, head_dim = key.shape
+        shape = (batch, self.max_decode_length, heads, head_dim)
+        cached_key = self.variable("cache", "cached_key", jnp.zeros, shape, key.dtype)
+        cached_value = self.variable("cache", "cached_value", jnp.zeros, shape, value.dtype)
+        start = (0, cache_index, 0, 0)
+        cached_key.value = jax.lax.dynamic_update_slice(cached_key.value, key, start)
+        cached_value.value = jax.lax.dynamic_update_slice(cached_value.value, value, start)
+        return cached_key.value, cached_value.value
+
+
+class DecoderLayer(nn.Module):
+    """y = LN(y + self_attn); y = LN(y + cross_attn); y = LN(y + ffn) (post-LN)."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+    deterministic: bool
+    decode: bool = False
+    max_decode_length: int | None = None
+
+    @nn.compact
+    def __call__(self, y, encoder_states, self_allowed, cross_allowed, example_ids, cache_index):
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        attn_kw = dict(decode=self.decode, max_decode_length=self.max_decode_length, **kw)
+        dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
+        norm = lambda name, h: layer_norm(eps=cfg.layer_norm_eps, name=name, **kw)(h)
+
+        h = DecoderAttention(cfg, is_cross_attention=False, name="self_attn", **attn_kw)(y, y, self_allowed, cache_index)
+        y = norm("self_attn_layer_norm", y + dropout(h))
+        h = DecoderAttention(cfg, is_cross_attention=True, name="encoder_attn", **attn_kw)(
+            y, encoder_states, cross_allowed, cache_index
+        )
+        y = norm("encoder_attn_layer_norm", y + dropout(h))
+        h = feed_forward(
+            y,
+            hidden_dim=cfg.decoder_ffn_dim,
+            model_dim=cfg.d_model,
+            std=cfg.init_std,
+            activation_dropout=cfg.activation_dropout,
+            example_ids=example_ids,
+            deterministic=self.deterministic,
+            **kw,
+        )
+        return norm("final_layer_norm", y + dropout(h))
+
+
+class _ScanDecoderLayer(DecoderLayer):
+    """DecoderLayer in nn.scan's (carry, ...) -> (carry, output) form."""
+
+    def __call__(self, y, *args):
+        y = super().__call__(y, *args)
+        return y, y
+
+
+def _self_attention_allowed(decoder_attention_mask, batch: int, length: int) -> jax.Array:
+    """Causal mask, plus the key padding mask when the step has more than one token (ref. §3.8)."""
+    causal = jnp.tril(jnp.ones((length, length), bool))[None]
+    if decoder_attention_mask is None or length == 1:
+        return jnp.broadcast_to(causal, (batch, length, length))
+    return causal & (decoder_attention_mask > 0)[:, None, :]
+
+
+def _cross_attention_allowed(mask: jax.Array, length: int, cache_index: jax.Array | None) -> jax.Array:
+    """(B, T, S) bool from a 2-D (B, S) or 3-D (B, T_total, S) decoder-encoder mask."""
+    if mask.ndim == 2:
+        return jnp.broadcast_to((mask > 0)[:, None, :], (mask.shape[0], length, mask.shape[1]))
+    if cache_index is not None:  # decoding: the rows of the positions being decoded
+        mask = jax.lax.dynamic_slice_in_dim(mask, cache_index, length, axis=1)
+    return mask > 0
+
+
+class Decoder(nn.Module):
+    """Token + position embedding, layernorm_embedding, then the layer stack."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+    scan_layers: bool = False
+    remat: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        token_embeds: jax.Array,
+        encoder_states: jax.Array,
+        cross_attention_mask: jax.Array,
+        decoder_attention_mask: jax.Array | None,
+        example_ids: jax.Array,
+        deterministic: bool,
+        decode: bool = False,
+        max_decode_length: int | None = None,
+        output_hidden_states: bool = False,
+    ) -> tuple[jax.Array, jax.Array | None]:
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        batch, length = token_embeds.shape[:2]
+
+        if decode:
+            index = self.variable("cache", "cache_index", lambda: jnp.zeros((), jnp.int32))
+            cache_index = index.value
+            index.value = cache_index + length
+            positions = cache_index + jnp.arange(length)
+            self_allowed = jnp.arange(max_decode_length)[None, :] <= positions[:, None]
+            self_allowed = jnp.broadcast_to(self_allowed[None], (batch, length, max_decode_length))
+        else:
+            cache_index = None
+            positions = jnp.arange(length)
+            self_allowed = _self_attention_allowed(decoder_attention_mask, batch, length)
+        cross_allowed = _cross_attention_allowed(cross_attention_mask, length, cache_index)
+
+        position_embeds = nn.Embed(
+            cfg.max_decoder_position_embeddings,
+            cfg.d_model,
+            embedding_init=normal_init(cfg.init_std, (POSITIONS, EMBED)),
+            name="embed_positions",
+            **kw,
+        )(positions)
+        y = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)(token_embeds + position_embeds[None])
+        y = ExampleDropout(cfg.dropout)(y, example_ids, deterministic)
+
+        layer_kw = dict(deterministic=deterministic, decode=decode, max_decode_length=max_decode_length, **kw)
+        args = (encoder_states, self_allowed, cross_allowed, example_ids, cache_index)
+        if self.scan_layers:
+            layer_cls = nn.remat(_ScanDecoderLayer) if self.remat else _ScanDecoderLayer
+            stack = nn.scan(
+                layer_cls,
+                variable_axes={"params": 0, "cache": 0},
+                split_rngs={"params": True, "dropout": True},
+                in_axes=(nn.broadcast,) * len(args),
+                length=cfg.decoder_layers,
+                metadata_params={nn.PARTITION_NAME: "layers"},
+            )(cfg, name="layers", **layer_kw)
+            last, per_layer = stack(y, *args)
+            return last, (jnp.concatenate([y[None], per_layer]) if output_hidden_states else None)
+
+        layer_cls = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        hidden = [y]
+        for j in range(cfg.decoder_layers):
+            y = layer_cls(cfg, name=f"layers_{j}", **layer_kw)(y, *args)
+            hidden.append(y)
+        return y, (jnp.stack(hidden) if output_hidden_states else None)

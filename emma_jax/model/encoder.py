@@ -1,0 +1,147 @@
+"""The EMMA encoder: text embedding, the concatenated sequence, post-LN Longformer layers."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+from emma_jax.configs import EmmaConfig
+from emma_jax.model import attention
+from emma_jax.model.layers import (
+    EMBED,
+    POSITIONS,
+    ExampleDropout,
+    head_projection,
+    layer_norm,
+    normal_init,
+    output_projection,
+    feed_forward,
+)
+
+Dtype = Any
+LOCAL_PROJECTIONS = ("query", "key", "value")
+GLOBAL_PROJECTIONS = ("query_global", "key_global", "value_global")
+
+
+class EncoderSelfAttention(nn.Module):
+    """Longformer self-attention with separate projections for global (text) queries."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array, masks: attention.EncoderMasks, attention_window: jax.Array) -> jax.Array:
+        cfg = self.config
+        kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype)
+        project = lambda name: head_projection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(x)
+        scale = cfg.encoder_head_dim**-0.5
+
+        def qkv(names):
+            q, k, v = (project(name) for name in names)
+            return q * scale, k, v  # the bias is added before scaling, as in the original
+
+        out = attention.longformer_attention(qkv(LOCAL_PROJECTIONS), qkv(GLOBAL_PROJECTIONS), masks, attention_window)
+        return output_projection(cfg.d_model, name="output", **kw)(out)
+
+
+class EncoderLayer(nn.Module):
+    """x = LN(x + attn(x)); x = LN(x + ffn(x)) (post-LN, as LED)."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+    deterministic: bool
+
+    @nn.compact
+    def __call__(self, x, masks, example_ids, attention_window):
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
+        h = EncoderSelfAttention(cfg, name="self_attn", **kw)(x, masks, attention_window)
+        x = layer_norm(eps=cfg.layer_norm_eps, name="self_attn_layer_norm", **kw)(x + dropout(h))
+        h = feed_forward(
+            x,
+            hidden_dim=cfg.encoder_ffn_dim,
+            model_dim=cfg.d_model,
+            std=cfg.init_std,
+            activation_dropout=cfg.activation_dropout,
+            example_ids=example_ids,
+            deterministic=self.deterministic,
+            **kw,
+        )
+        return layer_norm(eps=cfg.layer_norm_eps, name="final_layer_norm", **kw)(x + dropout(h))
+
+
+class _ScanEncoderLayer(EncoderLayer):
+    """EncoderLayer in nn.scan's (carry, per-layer input) -> (carry, output) form."""
+
+    def __call__(self, x, attention_window, masks, example_ids):
+        x = super().__call__(x, masks, example_ids, attention_window)
+        return x, x
+
+
+class Encoder(nn.Module):
+    """Text embedding, [scene | objects | text] concatenation and the layer stack."""
+
+    config: EmmaConfig
+    dtype: Dtype
+    param_dtype: Dtype
+    scan_layers: bool = False
+    remat: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        scene_embeds: jax.Array,
+        object_embeds: jax.Array,
+        text_token_embeds: jax.Array,
+        attention_mask: jax.Array,
+        global_attention_mask: jax.Array,
+        example_ids: jax.Array,
+        deterministic: bool,
+        output_hidden_states: bool = False,
+    ) -> tuple[jax.Array, jax.Array | None]:
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, deterministic)
+        layernorm_embedding = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)
+
+        text_length = text_token_embeds.shape[1]
+        positions = nn.Embed(
+            cfg.max_encoder_position_embeddings,
+            cfg.d_model,
+            embedding_init=normal_init(cfg.init_std, (POSITIONS, EMBED)),
+            name="embed_text_positions",
+            **kw,
+        )(jnp.arange(text_length))
+        # Text goes through layernorm_embedding here and again on the whole sequence (ref. §3.2).
+        text = dropout(layernorm_embedding(text_token_embeds + positions[None]))
+        x = jnp.concatenate([scene_embeds, object_embeds, text], axis=1).astype(self.dtype)
+        x = dropout(layernorm_embedding(x))
+
+        masks = attention.encoder_masks(attention_mask, global_attention_mask)
+        windows = jnp.asarray(cfg.attention_window, jnp.int32)
+        if self.scan_layers:
+            layer_cls = nn.remat(_ScanEncoderLayer) if self.remat else _ScanEncoderLayer
+            stack = nn.scan(
+                layer_cls,
+                variable_axes={"params": 0},
+                split_rngs={"params": True, "dropout": True},
+                in_axes=(0, nn.broadcast, nn.broadcast),
+                length=cfg.encoder_layers,
+                metadata_params={nn.PARTITION_NAME: "layers"},
+            )(cfg, deterministic=deterministic, name="layers", **kw)
+            last, per_layer = stack(x, windows, masks, example_ids)
+            hidden = jnp.concatenate([x[None], per_layer]) if output_hidden_states else None
+            return last, hidden
+
+        layer_cls = nn.remat(EncoderLayer) if self.remat else EncoderLayer
+        hidden = [x]
+        for i in range(cfg.encoder_layers):
+            x = layer_cls(cfg, deterministic=deterministic, name=f"layers_{i}", **kw)(x, masks, example_ids, windows[i])
+            hidden.append(x)
+        return x, (jnp.stack(hidden) if output_hidden_states else None)

@@ -1,0 +1,123 @@
+"""Small building blocks shared by the encoder and decoder: projections, layer norms, dropout.
+
+Every parameter carries logical axis names (see `docs/design.md`) so that training can shard
+them with one rules table; compute dtype and parameter dtype are separate on every layer.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+Dtype = Any
+
+# Logical axis names of parameters and key activations.
+VOCAB, EMBED, HEADS, KV, MLP = "vocab", "embed", "heads", "kv", "mlp"
+POSITIONS, LAYERS = "positions", "layers"
+BATCH, LENGTH = "batch", "length"
+
+
+def normal_init(std: float, axes: Sequence[str]):
+    return nn.with_logical_partitioning(nn.initializers.normal(stddev=std), tuple(axes))
+
+
+def zeros_init(axes: Sequence[str]):
+    return nn.with_logical_partitioning(nn.initializers.zeros_init(), tuple(axes))
+
+
+def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.Dense:
+    """A Linear layer (kernel (in, out) = torch weight.T) with named axes."""
+    return nn.Dense(
+        features,
+        dtype=dtype,
+        param_dtype=param_dtype,
+        kernel_init=normal_init(std, (in_axis, out_axis)),
+        bias_init=zeros_init((out_axis,)),
+        name=name,
+    )
+
+
+def head_projection(num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.DenseGeneral:
+    """D -> (heads, head_dim): a query, key or value projection."""
+    return nn.DenseGeneral(
+        (num_heads, head_dim),
+        axis=-1,
+        dtype=dtype,
+        param_dtype=param_dtype,
+        kernel_init=normal_init(std, (EMBED, HEADS, KV)),
+        bias_init=zeros_init((HEADS, KV)),
+        name=name,
+    )
+
+
+def output_projection(features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.DenseGeneral:
+    """(heads, head_dim) -> D: the attention output projection."""
+    return nn.DenseGeneral(
+        features,
+        axis=(-2, -1),
+        dtype=dtype,
+        param_dtype=param_dtype,
+        kernel_init=normal_init(std, (HEADS, KV, EMBED)),
+        bias_init=zeros_init((EMBED,)),
+        name=name,
+    )
+
+
+def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
+    """LayerNorm with float32 statistics (eps 1e-5 as in the original, not Flax's 1e-6)."""
+    return nn.LayerNorm(
+        epsilon=eps,
+        dtype=dtype,
+        param_dtype=param_dtype,
+        use_fast_variance=False,
+        force_float32_reductions=True,
+        scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (EMBED,)),
+        bias_init=zeros_init((EMBED,)),
+        name=name,
+    )
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """The exact (erf) GELU of torch.nn.functional.gelu."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+class ExampleDropout(nn.Module):
+    """Dropout whose mask for each example depends only on (rng, example id).
+
+    The rng comes from the `dropout` collection; folding in the example's index in the global
+    batch makes a step's randomness independent of how the batch is split across devices.
+    """
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, example_ids: jax.Array, deterministic: bool) -> jax.Array:
+        if deterministic or self.rate == 0.0:
+            return x
+        rng = self.make_rng("dropout")
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(rng, example_ids)
+        keep = jax.vmap(lambda key: jax.random.bernoulli(key, 1.0 - self.rate, x.shape[1:]))(keys)
+        return jnp.where(keep, x / (1.0 - self.rate), jnp.zeros_like(x)).astype(x.dtype)
+
+
+def feed_forward(
+    x: jax.Array,
+    *,
+    hidden_dim: int,
+    model_dim: int,
+    std: float,
+    activation_dropout: float,
+    example_ids: jax.Array,
+    deterministic: bool,
+    dtype: Dtype,
+    param_dtype: Dtype,
+) -> jax.Array:
+    """fc2(gelu(fc1 x)); call inside a compact method, so `fc1`/`fc2` belong to the caller."""
+    kw = dict(std=std, dtype=dtype, param_dtype=param_dtype)
+    h = gelu(dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
+    h = ExampleDropout(activation_dropout)(h, example_ids, deterministic)
+    return dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)
