@@ -92,6 +92,10 @@ class EmmaConfig:
         return self.d_model // self.decoder_attention_heads
 
     def replace(self, **changes: Any) -> "EmmaConfig":
+        """A copy with `changes`; a uniform attention window follows a change of encoder_layers."""
+        uniform = len(set(self.attention_window)) == 1
+        if "encoder_layers" in changes and "attention_window" not in changes and uniform:
+            changes["attention_window"] = self.attention_window[:1] * changes["encoder_layers"]
         return dataclasses.replace(self, **changes)
 
     def with_vocabulary(self, variant_name: str) -> "EmmaConfig":

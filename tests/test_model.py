@@ -1,0 +1,150 @@
+"""The Flax model's contract: shapes, jit, dropout, dtypes, vocabulary padding, input checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import linen as nn
+
+from emma_jax import configs, vocabulary
+from emma_jax.data.batch import BatchShape, synthetic_batch
+from emma_jax.data.batch import MODEL_INPUT_FIELDS
+from emma_jax.model import Emma
+from emma_jax.model.summary import parameter_count
+from emma_jax.model.validation import validate_inputs
+
+CONFIG = configs.EMMA_TINY
+SHAPE = BatchShape(batch_size=4, num_frames=2, num_objects=6, text_length=7, target_length=5)
+
+
+def model_inputs(batch):
+    return {k: v for k, v in batch.items() if k in MODEL_INPUT_FIELDS}
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return model_inputs(synthetic_batch(SHAPE, vocab_size=CONFIG.vocab_size, seed=3))
+
+
+@pytest.fixture(scope="module")
+def variables(batch):
+    return nn.meta.unbox(Emma(CONFIG).init(jax.random.PRNGKey(0), **batch))
+
+
+def test_output_shapes(batch, variables):
+    out = Emma(CONFIG).apply(variables, **batch, output_hidden_states=True)
+    b, t, s = SHAPE.batch_size, SHAPE.target_length, SHAPE.encoder_length
+    assert out.logits.shape == (b, t, CONFIG.vocab_size) and out.logits.dtype == jnp.float32
+    assert out.encoder_last_hidden_state.shape == (b, s, CONFIG.d_model)
+    assert out.encoder_hidden_states.shape == (CONFIG.encoder_layers + 1, b, s, CONFIG.d_model)
+    assert out.decoder_hidden_states.shape == (CONFIG.decoder_layers + 1, b, t, CONFIG.d_model)
+    np.testing.assert_array_equal(out.encoder_hidden_states[-1], out.encoder_last_hidden_state)
+
+
+def test_jit_compiles_once_per_shape(batch, variables):
+    traces = []
+
+    @jax.jit
+    def forward(v, x):
+        traces.append(1)
+        return Emma(CONFIG).apply(v, **x).logits
+
+    forward(variables, batch)
+    other = dict(batch, object_features=batch["object_features"] + 1.0)
+    forward(variables, other)
+    assert len(traces) == 1
+    smaller = model_inputs(synthetic_batch(BatchShape(2, 1, 3, 4, 3), vocab_size=CONFIG.vocab_size))
+    forward(variables, smaller)
+    assert len(traces) == 2
+
+
+def test_dropout_only_in_training_and_driven_by_the_rng(batch, variables):
+    model = Emma(CONFIG.replace(dropout=0.3))
+    eval_a = model.apply(variables, **batch).logits
+    eval_b = model.apply(variables, **batch, deterministic=True).logits
+    np.testing.assert_array_equal(eval_a, eval_b)
+    train = lambda seed: model.apply(variables, **batch, deterministic=False, rngs={"dropout": jax.random.PRNGKey(seed)}).logits
+    np.testing.assert_array_equal(train(1), train(1))
+    assert np.abs(train(1) - train(2)).max() > 1e-4
+    assert np.abs(train(1) - eval_a).max() > 1e-4
+
+
+def test_dropout_of_an_example_does_not_depend_on_its_batch(batch, variables):
+    """Splitting a batch (as devices do) with global example ids gives the same numbers."""
+    model = Emma(CONFIG.replace(dropout=0.3))
+    rngs = {"dropout": jax.random.PRNGKey(7)}
+    full = model.apply(variables, **batch, deterministic=False, rngs=rngs).logits
+    half = {k: v[2:] for k, v in batch.items()}
+    part = model.apply(variables, **half, example_ids=jnp.arange(2, 4), deterministic=False, rngs=rngs).logits
+    np.testing.assert_allclose(part, full[2:], atol=1e-6)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_logits(batch, variables):
+    out = Emma(CONFIG, dtype=jnp.bfloat16).apply(variables, **batch)
+    ref = Emma(CONFIG).apply(variables, **batch)
+    assert out.logits.dtype == jnp.float32
+    assert out.encoder_last_hidden_state.dtype == jnp.bfloat16
+    assert np.abs(out.logits - ref.logits).max() < 0.05
+
+
+def test_vocabulary_padding_stays_inside_the_model(batch):
+    model = Emma(CONFIG, vocab_pad_multiple=128)
+    boxed = model.init(jax.random.PRNGKey(0), **batch)
+    table = boxed["params"]["word_embeddings"]["embedding"]
+    assert table.value.shape[0] == 10368 and table.names == ("vocab", "embed")
+    out = model.apply(nn.meta.unbox(boxed), **batch)
+    assert out.logits.shape[-1] == CONFIG.vocab_size
+
+
+def test_every_parameter_has_logical_axes(batch):
+    boxed = Emma(CONFIG).init(jax.random.PRNGKey(0), **batch)
+    leaves = jax.tree_util.tree_leaves(boxed["params"], is_leaf=lambda x: isinstance(x, nn.LogicallyPartitioned))
+    assert leaves and all(isinstance(x, nn.LogicallyPartitioned) and len(x.names) == x.value.ndim for x in leaves)
+
+
+def test_pad_row_of_the_word_embedding_starts_at_zero(variables):
+    table = variables["params"]["word_embeddings"]["embedding"]
+    np.testing.assert_array_equal(table[vocabulary.PAD_ID], 0.0)
+    assert np.abs(table[vocabulary.BOS_ID]).max() > 0
+
+
+def test_parameter_counts_match_the_original():
+    """The original's trainable parameters: 19.5M (small) and 133.5M (base), ties counted once."""
+    assert parameter_count(configs.EMMA_SMALL) == 19_514_432
+    assert parameter_count(configs.EMMA_BASE) == 133_482_240
+
+
+# --- input validation ----------------------------------------------------------------------
+
+
+def broken(batch, **changes):
+    return {**batch, **changes}
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda b: {"object_features": b["object_features"][..., :100]}, "object_features: expected shape (4, 6, 2048)"),
+        (lambda b: {"scene_features": b["scene_features"][..., :10]}, "scene_features: expected shape (4, 2, 1024)"),
+        (lambda b: {"attention_mask": b["attention_mask"][:, :-1]}, "attention_mask: expected (B, S) = (4, 15)"),
+        (lambda b: {"global_attention_mask": b["global_attention_mask"][:, 1:]}, "global_attention_mask: expected shape (4, 15)"),
+        (lambda b: {"scene_frame_tokens": np.full_like(b["scene_frame_tokens"], 50)}, "scene_frame_tokens: expected frame sentinel ids 105..354 or pad 1, got 50"),
+        (lambda b: {"object_frame_tokens": np.full_like(b["object_frame_tokens"], 400)}, "object_frame_tokens: expected frame sentinel ids"),
+        (lambda b: {"visual_token_ids": np.full_like(b["visual_token_ids"], 200)}, "visual_token_ids: expected visual sentinel ids 5..104 or pad 1, got 200"),
+        (lambda b: {"language_token_ids": np.full_like(b["language_token_ids"], 99999)}, "language_token_ids: expected token ids in 0..10251"),
+        (lambda b: {"decoder_attention_mask": b["decoder_attention_mask"][:, :2]}, "decoder_attention_mask: expected shape (4, 5)"),
+        (lambda b: {"attention_mask": np.ones((4, 15, 15), np.int32)}, "decoder_encoder_attention_mask: required with a 3-D attention_mask"),
+    ],
+)
+def test_bad_inputs_are_refused_with_a_clear_message(batch, change, message):
+    with pytest.raises(ValueError, match=None) as error:
+        validate_inputs(CONFIG, broken(batch, **change(batch)))
+    assert message in str(error.value)
+
+
+def test_valid_inputs_pass_and_all_problems_are_listed(batch):
+    validate_inputs(CONFIG, batch)
+    bad = broken(batch, visual_token_ids=np.full_like(batch["visual_token_ids"], 200), object_features=batch["object_features"][..., :3])
+    with pytest.raises(ValueError) as error:
+        validate_inputs(CONFIG, bad)
+    assert "visual_token_ids" in str(error.value) and "object_features" in str(error.value)

@@ -1,0 +1,49 @@
+"""Parity with the ORIGINAL PyTorch EMMA on its golden weights, inputs and outputs."""
+
+import jax
+import numpy as np
+import pytest
+from golden_utils import GOLDEN_CASES, load_golden, model_inputs
+
+from emma_jax.convert import from_torch_state_dict
+from emma_jax.model import Emma
+
+TOLERANCE = 1e-4  # float32, at valid positions (issue 2)
+
+
+def golden_forward(golden_dir, name, **model_kwargs):
+    config, state_dict, arrays = load_golden(golden_dir, name)
+    scan = model_kwargs.get("scan_layers", False)
+    variables = from_torch_state_dict(state_dict, config, scan_layers=scan)
+    model = Emma(config, **model_kwargs)
+    outputs = jax.jit(lambda v, x: model.apply(v, **x, output_hidden_states=True))(variables, model_inputs(arrays))
+    return outputs, arrays
+
+
+def max_abs_diff(ours, theirs, valid):
+    return float(np.abs(np.asarray(ours) - theirs)[..., valid, :].max())
+
+
+@pytest.mark.parametrize("name", GOLDEN_CASES)
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_matches_original_at_every_layer(golden_dir, name, scan_layers):
+    outputs, ref = golden_forward(golden_dir, name, scan_layers=scan_layers)
+    enc_valid, dec_valid = ref["encoder_valid_mask"], ref["decoder_valid_mask"]
+    diffs = {"logits": max_abs_diff(outputs.logits, ref["logits"], dec_valid)}
+    diffs["encoder_last_hidden_state"] = max_abs_diff(outputs.encoder_last_hidden_state, ref["encoder_last_hidden_state"], enc_valid)
+    for i, (ours, theirs) in enumerate(zip(outputs.encoder_hidden_states, ref["encoder_hidden_states"], strict=True)):
+        diffs[f"encoder_hidden_states[{i}]"] = max_abs_diff(ours, theirs, enc_valid)
+    for i, (ours, theirs) in enumerate(zip(outputs.decoder_hidden_states, ref["decoder_hidden_states"], strict=True)):
+        diffs[f"decoder_hidden_states[{i}]"] = max_abs_diff(ours, theirs, dec_valid)
+    print(name, diffs)
+    assert max(diffs.values()) <= TOLERANCE, diffs
+
+
+def test_multiframe_case_depends_on_the_window(golden_dir):
+    """Full attention would move the multi-frame encoder states by ~0.1: the window matters."""
+    config, state_dict, arrays = load_golden(golden_dir, "emma_small_multiframe_public")
+    wide = config.replace(attention_window=(1024,) * config.encoder_layers)
+    variables = from_torch_state_dict(state_dict, config)
+    states = Emma(wide).apply(variables, **model_inputs(arrays)).encoder_last_hidden_state
+    diff = max_abs_diff(states, arrays["encoder_last_hidden_state"], arrays["encoder_valid_mask"])
+    assert diff > 1e-2
