@@ -278,3 +278,18 @@ def _random_sentence(rng: np.random.Generator, max_length: int, vocab_size: int)
 def synthetic_batch(shape: BatchShape, *, seed: int = 0, **kwargs) -> dict[str, np.ndarray]:
     """One collated batch of `synthetic_examples`."""
     return collate(synthetic_examples(shape.batch_size, shape, seed=seed, **kwargs), shape)
+
+
+def filler_batch(
+    template: EncodedExample,
+    shape: BatchShape,
+    *,
+    decoder_start_token_id: int = vocabulary.EOS_ID,
+) -> dict[str, np.ndarray]:
+    """A batch of filler rows only, with the keys and shapes `collate([template], shape)` has.
+
+    For a process with nothing left to read while others still have examples (evaluation).
+    """
+    use_3d = template.uses_temporal_masks
+    row = _filler_row(_collate_row(template, shape, 0, decoder_start_token_id, use_3d), shape, decoder_start_token_id, use_3d)
+    return {key: np.stack([value] * shape.batch_size) for key, value in row.items()}
