@@ -1,0 +1,1 @@
+"""Task functions: instance (+ rng) -> source text, target text and visual inputs."""
