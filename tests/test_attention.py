@@ -100,3 +100,37 @@ def test_windows_apply_per_layer():
     narrow_wide, narrow_wider = hidden((8, 16)), hidden((8, 128))
     np.testing.assert_array_equal(narrow_wide[1], narrow_wider[1])
     assert np.abs(narrow_wide[2] - narrow_wider[2]).max() > 1e-4
+
+
+def random_temporal_mask(rng, batch, length, text_start):
+    """A 3-D mask from random temporal ids: pads 0, history and text -1, future frames 1..3."""
+    ids = rng.choice([0, -1, 1, 2, 3], size=(batch, length), p=[0.1, 0.3, 0.2, 0.2, 0.2])
+    ids[:, text_start:] = np.where(rng.uniform(size=(batch, length - text_start)) > 0.1, -1, 0)
+    mask = (ids[:, None, :] <= ids[:, :, None]) & (ids[:, :, None] != 0) & (ids[:, None, :] != 0)
+    is_global = np.zeros((batch, length), bool)
+    is_global[:, text_start:] = ids[:, text_start:] != 0
+    return mask.astype(np.int32), is_global
+
+
+@pytest.mark.parametrize("window, length", [(128, 300), (6, 61), (40, 300)])
+@pytest.mark.parametrize("mask_dims", [2, 3])
+def test_banded_attention_equals_dense(window, length, mask_dims):
+    rng = np.random.default_rng(window + length + mask_dims)
+    batch, text_start = 2, length - 25
+    if mask_dims == 2:
+        real, is_global = layout(batch, length, text_start, rng)
+        attention_mask = real.astype(np.int32)
+    else:
+        attention_mask, is_global = random_temporal_mask(rng, batch, length, text_start)
+    masks = encoder_masks(jnp.asarray(attention_mask), jnp.asarray(is_global, jnp.int32))
+    local, global_ = random_qkv(rng, batch, length), random_qkv(rng, batch, length)
+    dense = longformer_attention(local, global_, masks, window, impl="dense")
+    banded = longformer_attention(local, global_, masks, window, impl="banded", max_global_tokens=length - text_start)
+    np.testing.assert_allclose(np.asarray(banded), np.asarray(dense), atol=2e-6)
+
+
+def test_unknown_attention_impl_is_refused():
+    masks = encoder_masks(jnp.ones((1, 4), jnp.int32), jnp.zeros((1, 4), jnp.int32))
+    qkv = random_qkv(np.random.default_rng(0), 1, 4)
+    with pytest.raises(ValueError, match="unknown attention impl 'flash'"):
+        longformer_attention(qkv, qkv, masks, 4, impl="flash")

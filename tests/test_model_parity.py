@@ -25,9 +25,9 @@ def max_abs_diff(ours, theirs, valid):
 
 
 @pytest.mark.parametrize("name", GOLDEN_CASES)
-@pytest.mark.parametrize("scan_layers", [False, True])
-def test_matches_original_at_every_layer(golden_dir, name, scan_layers):
-    outputs, ref = golden_forward(golden_dir, name, scan_layers=scan_layers)
+@pytest.mark.parametrize("scan_layers, attention_impl", [(False, "dense"), (True, "dense"), (False, "banded"), (True, "banded")])
+def test_matches_original_at_every_layer(golden_dir, name, scan_layers, attention_impl):
+    outputs, ref = golden_forward(golden_dir, name, scan_layers=scan_layers, attention_impl=attention_impl)
     enc_valid, dec_valid = ref["encoder_valid_mask"], ref["decoder_valid_mask"]
     diffs = {"logits": max_abs_diff(outputs.logits, ref["logits"], dec_valid)}
     diffs["encoder_last_hidden_state"] = max_abs_diff(outputs.encoder_last_hidden_state, ref["encoder_last_hidden_state"], enc_valid)
@@ -35,7 +35,7 @@ def test_matches_original_at_every_layer(golden_dir, name, scan_layers):
         diffs[f"encoder_hidden_states[{i}]"] = max_abs_diff(ours, theirs, enc_valid)
     for i, (ours, theirs) in enumerate(zip(outputs.decoder_hidden_states, ref["decoder_hidden_states"], strict=True)):
         diffs[f"decoder_hidden_states[{i}]"] = max_abs_diff(ours, theirs, dec_valid)
-    print(name, diffs)
+    print(name, attention_impl, "scan" if scan_layers else "", diffs)
     assert max(diffs.values()) <= TOLERANCE, diffs
 
 

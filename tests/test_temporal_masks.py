@@ -77,9 +77,10 @@ def test_text_queries_see_text_and_history_but_no_future_frame():
     batch = trajectory_batch(np.random.default_rng(0))
     masks = encoder_masks(jnp.asarray(batch["attention_mask"]), jnp.asarray(batch["global_attention_mask"]))
     text_rows = np.flatnonzero(batch["global_attention_mask"][0])
-    visible = np.asarray(masks.global_query_keys[0])[text_rows]
+    assert len(text_rows) == SHAPE.text_length
+    visible = np.asarray(masks.global_query_keys[0])
     expected = token_temporal_ids() == -1  # history frames and text
-    assert (visible == expected[None]).all()
+    np.testing.assert_array_equal(visible, expected)
 
 
 def test_a_future_frame_never_influences_an_earlier_one(model_and_variables):

@@ -3,8 +3,9 @@
 The encoder follows the dense formulation of reference §3.6/§3.7, which equals the original's
 banded Longformer result: a non-global query attends (local q/k/v) to keys inside its window
 that its mask allows and are not global, plus every global key at any distance; a global (text)
-query attends with its own q/k/v projections. All of it sits behind `longformer_attention`, so
-a banded O(S·window) implementation can replace the dense one and be tested against it.
+query attends with its own q/k/v projections. `longformer_attention` is the one entry point;
+`impl="dense"` scores every pair (O(S²)), `impl="banded"` only the window and the global
+columns (O(S·(window + G))), with the same result.
 """
 
 from __future__ import annotations
@@ -15,16 +16,20 @@ import jax
 import jax.numpy as jnp
 
 MASK_VALUE = -1e9  # finite, so fully masked rows stay finite (exp underflows to exactly 0)
+ATTENTION_IMPLS = ("dense", "banded")
 
 
 class EncoderMasks(NamedTuple):
-    """Window-independent parts of the encoder masks, for a batch of sequences of length S."""
+    """Window-independent parts of the encoder masks for sequences of length S.
 
-    local_keys: jax.Array  # (B, S, S) bool: keys a non-global query may see inside its window
-    global_keys: jax.Array  # (B, S) bool: global tokens, visible to every non-global query
-    global_query_keys: jax.Array  # (B, S, S) bool: keys a global query sees
-    is_global: jax.Array  # (B, S) bool: queries that use the global projections
-    zero_rows: jax.Array  # (B, S) bool: query rows whose output is set to 0 (2-D pads)
+    `local_keys` is (B, 1, S) for 2-D masks (the same for every query) and (B, S, S) for 3-D.
+    """
+
+    local_keys: jax.Array  # keys a non-global query may see inside its window (never global)
+    global_keys: jax.Array  # (B, S) global tokens, visible to every non-global query
+    global_query_keys: jax.Array  # (B, S) keys every global query sees
+    is_global: jax.Array  # (B, S) queries that use the global projections
+    zero_rows: jax.Array  # (B, S) query rows whose output is set to 0 (2-D pads)
 
 
 def encoder_masks(attention_mask: jax.Array, global_attention_mask: jax.Array) -> EncoderMasks:
@@ -32,11 +37,10 @@ def encoder_masks(attention_mask: jax.Array, global_attention_mask: jax.Array) -
     is_global = global_attention_mask > 0
     if attention_mask.ndim == 2:
         real = attention_mask > 0
-        allowed = jnp.broadcast_to(real[:, None, :], real.shape + real.shape[-1:])
         return EncoderMasks(
-            local_keys=allowed & ~is_global[:, None, :],
+            local_keys=(real & ~is_global)[:, None, :],
             global_keys=is_global,
-            global_query_keys=allowed,
+            global_query_keys=real,
             is_global=is_global,
             zero_rows=~real,
         )
@@ -46,30 +50,31 @@ def encoder_masks(attention_mask: jax.Array, global_attention_mask: jax.Array) -
     column_count = allowed.sum(axis=1)  # (B, S)
     visible_to_all = column_count == column_count.max(axis=-1, keepdims=True)
     self_visible = jnp.diagonal(allowed, axis1=1, axis2=2)
-    keys = visible_to_all & ~(is_global & ~self_visible)
     return EncoderMasks(
         local_keys=allowed & ~is_global[:, None, :],
         global_keys=is_global,
-        global_query_keys=jnp.broadcast_to(keys[:, None, :], allowed.shape),
+        global_query_keys=visible_to_all & ~(is_global & ~self_visible),
         is_global=is_global,
         zero_rows=jnp.zeros_like(is_global),
     )
 
 
-def window_band(length: int, attention_window: jax.Array | int) -> jax.Array:
-    """(S, S) bool: |i - j| <= attention_window / 2 (the one-sided Longformer window)."""
-    positions = jnp.arange(length)
-    return jnp.abs(positions[:, None] - positions[None, :]) <= attention_window // 2
+def window_band(query_positions: jax.Array, key_positions: jax.Array, attention_window) -> jax.Array:
+    """|i - j| <= attention_window / 2 (the one-sided Longformer window)."""
+    return jnp.abs(query_positions[..., :, None] - key_positions[..., None, :]) <= attention_window // 2
+
+
+def _masked_softmax(scores: jax.Array, allowed: jax.Array) -> jax.Array:
+    return jax.nn.softmax(jnp.where(allowed, scores, MASK_VALUE), axis=-1)
 
 
 def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
     """softmax(q·k masked) · v with the softmax in float32.
 
-    query (B, Q, H, dh), already scaled; key/value (B, K, H, dh); allowed (B, Q, K) bool.
+    query (B, Q, H, dh), already scaled; key/value (B, K, H, dh); allowed broadcastable to (B, Q, K).
     """
     scores = jnp.einsum("bqhd,bkhd->bhqk", query, key, preferred_element_type=jnp.float32)
-    scores = jnp.where(allowed[:, None, :, :], scores, MASK_VALUE)
-    probs = jax.nn.softmax(scores, axis=-1).astype(value.dtype)
+    probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", probs, value)
 
 
@@ -77,13 +82,100 @@ def longformer_attention(
     local_qkv: tuple[jax.Array, jax.Array, jax.Array],
     global_qkv: tuple[jax.Array, jax.Array, jax.Array],
     masks: EncoderMasks,
-    attention_window: jax.Array | int,
+    attention_window,
+    *,
+    impl: str = "dense",
+    max_global_tokens: int | None = None,
 ) -> jax.Array:
-    """EMMA's encoder self-attention, dense formulation. Inputs (B, S, H, dh), q scaled."""
-    length = local_qkv[0].shape[1]
-    band = window_band(length, attention_window)
+    """EMMA's encoder self-attention. Inputs (B, S, H, dh) with q scaled; output (B, S, H, dh).
+
+    `impl="banded"` needs a static `attention_window` and `max_global_tokens` >= the number
+    of global tokens in any row (the text length, since only text tokens are global).
+    """
+    if impl == "dense":
+        out = _dense_longformer(local_qkv, global_qkv, masks, attention_window)
+    elif impl == "banded":
+        if max_global_tokens is None:
+            raise ValueError("banded attention needs max_global_tokens (an upper bound on global tokens per row)")
+        out = _banded_longformer(local_qkv, global_qkv, masks, int(attention_window), max_global_tokens)
+    else:
+        raise ValueError(f"unknown attention impl {impl!r}; expected one of {ATTENTION_IMPLS}")
+    return jnp.where(masks.zero_rows[:, :, None, None], jnp.zeros_like(out), out)
+
+
+def _dense_longformer(local_qkv, global_qkv, masks, attention_window):
+    positions = jnp.arange(local_qkv[0].shape[1])
+    band = window_band(positions, positions, attention_window)
     local_allowed = (band[None] & masks.local_keys) | masks.global_keys[:, None, :]
     local = dot_product_attention(*local_qkv, local_allowed)
-    global_ = dot_product_attention(*global_qkv, masks.global_query_keys)
-    out = jnp.where(masks.is_global[:, :, None, None], global_, local)
-    return jnp.where(masks.zero_rows[:, :, None, None], jnp.zeros_like(out), out)
+    global_ = dot_product_attention(*global_qkv, masks.global_query_keys[:, None, :])
+    return jnp.where(masks.is_global[:, :, None, None], global_, local)
+
+
+def _blocks_with_neighbours(x: jax.Array, block: int, num_blocks: int) -> jax.Array:
+    """(B, S', ...) -> (B, nb, 3·block, ...): each block with the blocks before and after it."""
+    pad = [(0, 0), (block, block)] + [(0, 0)] * (x.ndim - 2)
+    padded = jnp.pad(x, pad)
+    shifted = [padded[:, k * block : (k + num_blocks) * block] for k in range(3)]
+    shifted = [s.reshape((s.shape[0], num_blocks, block) + s.shape[2:]) for s in shifted]
+    return jnp.concatenate(shifted, axis=2)
+
+
+def _banded_local_keys(local_keys: jax.Array, length: int, block: int, num_blocks: int) -> jax.Array:
+    """The window part of `local_keys`, laid out as (B, nb, block, 3·block)."""
+    padded_length = num_blocks * block
+    if local_keys.shape[1] == 1:  # 2-D masks: one key vector for every query
+        keys = jnp.pad(local_keys[:, 0], [(0, 0), (0, padded_length - length)])
+        return _blocks_with_neighbours(keys, block, num_blocks)[:, :, None, :]
+    rows = jnp.pad(local_keys, [(0, 0), (0, padded_length - length), (block, padded_length - length + block)])
+    rows = rows.reshape(rows.shape[0], num_blocks, block, rows.shape[-1])
+    columns = jnp.arange(num_blocks)[:, None] * block + jnp.arange(3 * block)[None]  # padded key index
+    return jnp.take_along_axis(rows, columns[None, :, None, :], axis=-1)
+
+
+def _global_slots(is_global: jax.Array, max_global_tokens: int) -> tuple[jax.Array, jax.Array]:
+    """Positions of each row's global tokens, in order, padded to max_global_tokens."""
+    order = jnp.argsort(~is_global, axis=-1, stable=True)[:, :max_global_tokens]
+    return order, jnp.take_along_axis(is_global, order, axis=-1)
+
+
+def _banded_longformer(local_qkv, global_qkv, masks, attention_window: int, max_global_tokens: int):
+    query, key, value = local_qkv
+    batch, length, heads, head_dim = query.shape
+    block = max(attention_window // 2, 1)
+    num_blocks = -(-length // block)
+    pad = [(0, 0), (0, num_blocks * block - length), (0, 0), (0, 0)]
+    query_blocks = jnp.pad(query, pad).reshape(batch, num_blocks, block, heads, head_dim)
+    key_band = _blocks_with_neighbours(jnp.pad(key, pad), block, num_blocks)
+    value_band = _blocks_with_neighbours(jnp.pad(value, pad), block, num_blocks)
+
+    query_positions = jnp.arange(num_blocks)[:, None] * block + jnp.arange(block)[None]
+    key_positions = query_positions[:, :1] - block + jnp.arange(3 * block)[None]
+    in_range = (key_positions >= 0) & (key_positions < length)
+    band = window_band(query_positions, key_positions, attention_window) & in_range[:, None, :]
+    band_allowed = band[None] & _banded_local_keys(masks.local_keys, length, block, num_blocks)
+
+    slots, slot_valid = _global_slots(masks.global_keys, max_global_tokens)
+    take = lambda x: jnp.take_along_axis(x, slots[:, :, None, None], axis=1)
+    global_key, global_value = take(key), take(value)  # global columns use the LOCAL key/value
+
+    band_scores = jnp.einsum("bnqhd,bnkhd->bhnqk", query_blocks, key_band, preferred_element_type=jnp.float32)
+    column_scores = jnp.einsum("bnqhd,bghd->bhnqg", query_blocks, global_key, preferred_element_type=jnp.float32)
+    scores = jnp.concatenate([column_scores, band_scores], axis=-1)
+    allowed = jnp.concatenate(
+        [
+            jnp.broadcast_to(slot_valid[:, None, None, :], (batch, num_blocks, block, max_global_tokens)),
+            jnp.broadcast_to(band_allowed, (batch, num_blocks, block, 3 * block)),
+        ],
+        axis=-1,
+    )
+    probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
+    local = jnp.einsum("bhnqg,bghd->bnqhd", probs[..., :max_global_tokens], global_value)
+    local = local + jnp.einsum("bhnqk,bnkhd->bnqhd", probs[..., max_global_tokens:], value_band)
+    local = local.reshape(batch, num_blocks * block, heads, head_dim)[:, :length]
+
+    global_query = jnp.take_along_axis(global_qkv[0], slots[:, :, None, None], axis=1)
+    global_out = dot_product_attention(global_query, *global_qkv[1:], masks.global_query_keys[:, None, :])
+    rows = jnp.where(slot_valid, slots, length)  # unused slots scatter out of range and are dropped
+    scattered = jnp.zeros_like(local).at[jnp.arange(batch)[:, None], rows].set(global_out, mode="drop")
+    return jnp.where(masks.is_global[:, :, None, None], scattered, local)

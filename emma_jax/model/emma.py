@@ -74,6 +74,7 @@ class Emma(nn.Module):
     scan_layers: bool = False
     remat: bool = False
     vocab_pad_multiple: int = 1
+    attention_impl: str = "dense"  # or "banded": O(S·window) encoder attention, same result
 
     def setup(self):
         cfg = self.config
@@ -87,7 +88,7 @@ class Emma(nn.Module):
         self.scene_embeddings = VisualEmbedding(cfg, "scene_features", **kw)
         self.object_embeddings = VisualEmbedding(cfg, "object_features", **kw)
         stack_kw = dict(scan_layers=self.scan_layers, remat=self.remat, **kw)
-        self.encoder = Encoder(cfg, **stack_kw)
+        self.encoder = Encoder(cfg, attention_impl=self.attention_impl, **stack_kw)
         self.decoder = Decoder(cfg, **stack_kw)
 
     def encode(

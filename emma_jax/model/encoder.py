@@ -32,6 +32,8 @@ class EncoderSelfAttention(nn.Module):
     config: EmmaConfig
     dtype: Dtype
     param_dtype: Dtype
+    impl: str = "dense"
+    max_global_tokens: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, masks: attention.EncoderMasks, attention_window: jax.Array) -> jax.Array:
@@ -44,7 +46,14 @@ class EncoderSelfAttention(nn.Module):
             q, k, v = (project(name) for name in names)
             return q * scale, k, v  # the bias is added before scaling, as in the original
 
-        out = attention.longformer_attention(qkv(LOCAL_PROJECTIONS), qkv(GLOBAL_PROJECTIONS), masks, attention_window)
+        out = attention.longformer_attention(
+            qkv(LOCAL_PROJECTIONS),
+            qkv(GLOBAL_PROJECTIONS),
+            masks,
+            attention_window,
+            impl=self.impl,
+            max_global_tokens=self.max_global_tokens,
+        )
         return output_projection(cfg.d_model, name="output", **kw)(out)
 
 
@@ -55,13 +64,18 @@ class EncoderLayer(nn.Module):
     dtype: Dtype
     param_dtype: Dtype
     deterministic: bool
+    attention_impl: str = "dense"
+    max_global_tokens: int | None = None
+    static_window: int | None = None  # overrides the scanned per-layer window (banded needs it static)
 
     @nn.compact
     def __call__(self, x, masks, example_ids, attention_window):
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
-        h = EncoderSelfAttention(cfg, name="self_attn", **kw)(x, masks, attention_window)
+        window = attention_window if self.static_window is None else self.static_window
+        attn = EncoderSelfAttention(cfg, impl=self.attention_impl, max_global_tokens=self.max_global_tokens, name="self_attn", **kw)
+        h = attn(x, masks, window)
         x = layer_norm(eps=cfg.layer_norm_eps, name="self_attn_layer_norm", **kw)(x + dropout(h))
         h = feed_forward(
             x,
@@ -92,6 +106,7 @@ class Encoder(nn.Module):
     param_dtype: Dtype
     scan_layers: bool = False
     remat: bool = False
+    attention_impl: str = "dense"
 
     @nn.compact
     def __call__(
@@ -124,8 +139,14 @@ class Encoder(nn.Module):
         x = dropout(layernorm_embedding(x))
 
         masks = attention.encoder_masks(attention_mask, global_attention_mask)
-        windows = jnp.asarray(cfg.attention_window, jnp.int32)
+        layer_kw = dict(
+            deterministic=deterministic,
+            attention_impl=self.attention_impl,
+            max_global_tokens=text_length,  # only text tokens are global
+            **kw,
+        )
         if self.scan_layers:
+            layer_kw["static_window"] = self._static_scan_window()
             layer_cls = nn.remat(_ScanEncoderLayer) if self.remat else _ScanEncoderLayer
             stack = nn.scan(
                 layer_cls,
@@ -134,14 +155,26 @@ class Encoder(nn.Module):
                 in_axes=(0, nn.broadcast, nn.broadcast),
                 length=cfg.encoder_layers,
                 metadata_params={nn.PARTITION_NAME: "layers"},
-            )(cfg, deterministic=deterministic, name="layers", **kw)
+            )(cfg, name="layers", **layer_kw)
+            windows = jnp.asarray(cfg.attention_window, jnp.int32)
             last, per_layer = stack(x, windows, masks, example_ids)
             hidden = jnp.concatenate([x[None], per_layer]) if output_hidden_states else None
             return last, hidden
 
         layer_cls = nn.remat(EncoderLayer) if self.remat else EncoderLayer
         hidden = [x]
-        for i in range(cfg.encoder_layers):
-            x = layer_cls(cfg, deterministic=deterministic, name=f"layers_{i}", **kw)(x, masks, example_ids, windows[i])
+        for i, window in enumerate(cfg.attention_window):
+            x = layer_cls(cfg, name=f"layers_{i}", **layer_kw)(x, masks, example_ids, window)
             hidden.append(x)
         return x, (jnp.stack(hidden) if output_hidden_states else None)
+
+    def _static_scan_window(self) -> int | None:
+        """Banded attention needs a static window; scanned layers then share one."""
+        if self.attention_impl == "dense":
+            return None
+        if len(set(self.config.attention_window)) != 1:
+            raise ValueError(
+                f"banded attention with scan_layers needs one attention window for all layers, "
+                f"got {self.config.attention_window}; use scan_layers=False"
+            )
+        return self.config.attention_window[0]
