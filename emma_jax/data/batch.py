@@ -37,7 +37,7 @@ right with `decoder_start_token_id` (2) in front, as `shift_right(labels)`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -130,18 +130,84 @@ class EncodedExample:
         return self.scene_temporal_ids is not None
 
 
-def _pad_to(values: np.ndarray, length: int, pad_value, *, field: str, index: int) -> np.ndarray:
-    """Right-pad (or refuse to truncate) the first axis of one example's field."""
-    if len(values) > length:
-        raise ValueError(f"example {index}: {field} has {len(values)} entries, more than the bucket's {length}")
-    pad = [(0, length - len(values))] + [(0, 0)] * (values.ndim - 1)
-    return np.pad(values, pad, constant_values=pad_value)
-
-
 def temporal_attention_mask(query_ids: np.ndarray, key_ids: np.ndarray) -> np.ndarray:
     """M[i, j] = 1 iff tid_j <= tid_i and both non-zero (reference §3.7)."""
     allowed = (key_ids[None, :] <= query_ids[:, None]) & (query_ids[:, None] != 0) & (key_ids[None, :] != 0)
     return allowed.astype(np.int32)
+
+
+def _empty_batch(
+    shape: BatchShape, *, scene_dim: int, object_dim: int, use_3d: bool, start_id: int
+) -> dict[str, np.ndarray]:
+    """A batch of filler rows: no real tokens, pad ids, ignored labels, task_id FILLER_TASK_ID."""
+    b, f, n, l, t, s = (shape.batch_size, shape.num_frames, shape.num_objects, shape.text_length,
+                        shape.target_length, shape.encoder_length)
+    pad = vocabulary.PAD_ID
+    batch = {
+        "scene_features": np.zeros((b, f, scene_dim), np.float32),
+        "scene_coordinates": np.zeros((b, f, 4), np.float32),
+        "scene_frame_tokens": np.full((b, f), pad, np.int32),
+        "object_features": np.zeros((b, n, object_dim), np.float32),
+        "object_coordinates": np.zeros((b, n, 4), np.float32),
+        "object_frame_tokens": np.full((b, n), pad, np.int32),
+        "visual_token_ids": np.full((b, n), pad, np.int32),
+        "language_token_ids": np.full((b, l), pad, np.int32),
+        "attention_mask": np.zeros((b, s, s) if use_3d else (b, s), np.int32),
+        "global_attention_mask": np.zeros((b, s), np.int32),
+        "decoder_input_ids": np.full((b, t), pad, np.int32),
+        "decoder_attention_mask": np.zeros((b, t), np.int32),
+        "labels": np.full((b, t), IGNORE_LABEL, np.int32),
+        "task_id": np.full((b,), FILLER_TASK_ID, np.int32),
+    }
+    batch["decoder_input_ids"][:, 0] = start_id
+    if use_3d:
+        batch["decoder_encoder_attention_mask"] = np.zeros((b, t, s), np.int32)
+    return batch
+
+
+def _check_fits(ex: EncodedExample, shape: BatchShape, index: int) -> None:
+    sizes = {
+        "scene_features": (len(ex.scene_features), shape.num_frames),
+        "object_features": (len(ex.object_features), shape.num_objects),
+        "language_token_ids": (len(ex.language_token_ids), shape.text_length),
+        "target_token_ids": (len(ex.target_token_ids), shape.target_length),
+    }
+    for field, (size, limit) in sizes.items():
+        if size > limit:
+            raise ValueError(f"example {index} ({ex.task}): {field} has {size} entries, more than the bucket's {limit}")
+
+
+def _fill_row(batch: dict[str, np.ndarray], i: int, ex: EncodedExample, shape: BatchShape, use_3d: bool) -> None:
+    """Write example `ex` into row i of `batch`, each block left-aligned in its slot."""
+    _check_fits(ex, shape, i)
+    f, n, l, t = len(ex.scene_features), len(ex.object_features), len(ex.language_token_ids), len(ex.target_token_ids)
+    for key in ("scene_features", "scene_coordinates", "scene_frame_tokens"):
+        batch[key][i, :f] = getattr(ex, key)
+    for key in ("object_features", "object_coordinates", "object_frame_tokens", "visual_token_ids"):
+        batch[key][i, :n] = getattr(ex, key)
+    batch["language_token_ids"][i, :l] = ex.language_token_ids
+    text_start = shape.num_frames + shape.num_objects
+    batch["global_attention_mask"][i, text_start : text_start + l] = 1
+
+    batch["labels"][i, :t] = ex.target_token_ids
+    shifted = ex.target_token_ids[: shape.target_length - 1]  # shift_right(labels)
+    batch["decoder_input_ids"][i, 1 : 1 + len(shifted)] = shifted
+    batch["decoder_attention_mask"][i, :t] = 1
+    batch["task_id"][i] = task_id(ex.task)
+
+    if not use_3d:
+        batch["attention_mask"][i, :f] = 1
+        batch["attention_mask"][i, shape.num_frames : shape.num_frames + n] = 1
+        batch["attention_mask"][i, text_start : text_start + l] = 1
+        return
+    encoder_ids = np.zeros(shape.encoder_length, np.int64)
+    encoder_ids[:f] = ex.scene_temporal_ids
+    encoder_ids[shape.num_frames : shape.num_frames + n] = ex.object_temporal_ids
+    encoder_ids[text_start : text_start + l] = -1  # real text tokens have temporal id -1
+    target_ids = np.zeros(shape.target_length, np.int64)
+    target_ids[:t] = ex.target_temporal_ids
+    batch["attention_mask"][i] = temporal_attention_mask(encoder_ids, encoder_ids)
+    batch["decoder_encoder_attention_mask"][i] = temporal_attention_mask(target_ids, encoder_ids)
 
 
 def collate(
@@ -155,77 +221,37 @@ def collate(
     Filler rows have no real tokens, labels all IGNORE_LABEL and task_id FILLER_TASK_ID, so they
     add nothing to the loss; they keep the batch size fixed at the end of an epoch.
     """
+    if not examples:
+        raise ValueError("cannot collate an empty list of examples")
     if len(examples) > shape.batch_size:
         raise ValueError(f"{len(examples)} examples do not fit a batch of {shape.batch_size}")
     temporal = {ex.uses_temporal_masks for ex in examples}
     if len(temporal) > 1:
         raise ValueError("a batch mixes examples with and without temporal ids")
     use_3d = temporal == {True}
+    batch = filler_batch(examples[0], shape, decoder_start_token_id=decoder_start_token_id)
+    for i, ex in enumerate(examples):
+        _fill_row(batch, i, ex, shape, use_3d)
+    return batch
 
-    rows = [_collate_row(ex, shape, i, decoder_start_token_id, use_3d) for i, ex in enumerate(examples)]
-    rows += [_filler_row(rows[0] if rows else None, shape, decoder_start_token_id, use_3d)] * (
-        shape.batch_size - len(rows)
+
+def filler_batch(
+    template: EncodedExample,
+    shape: BatchShape,
+    *,
+    decoder_start_token_id: int = vocabulary.EOS_ID,
+) -> dict[str, np.ndarray]:
+    """A batch of filler rows only, with the keys and shapes `collate([template], shape)` has.
+
+    For a process with nothing left to read while others still have examples (evaluation).
+    """
+    return _empty_batch(
+        shape,
+        scene_dim=template.scene_features.shape[-1],
+        object_dim=template.object_features.shape[-1],
+        use_3d=template.uses_temporal_masks,
+        start_id=decoder_start_token_id,
     )
-    return {key: np.stack([row[key] for row in rows]) for key in rows[0]}
-
-
-def _collate_row(ex: EncodedExample, shape: BatchShape, index: int, start_id: int, use_3d: bool) -> dict:
-    f, n, l, t = len(ex.scene_features), len(ex.object_features), len(ex.language_token_ids), len(ex.target_token_ids)
-    pad = vocabulary.PAD_ID
-    row = {
-        "scene_features": _pad_to(ex.scene_features.astype(np.float32), shape.num_frames, 0, field="scene_features", index=index),
-        "scene_coordinates": _pad_to(ex.scene_coordinates.astype(np.float32), shape.num_frames, 0, field="scene_coordinates", index=index),
-        "scene_frame_tokens": _pad_to(ex.scene_frame_tokens, shape.num_frames, pad, field="scene_frame_tokens", index=index),
-        "object_features": _pad_to(ex.object_features.astype(np.float32), shape.num_objects, 0, field="object_features", index=index),
-        "object_coordinates": _pad_to(ex.object_coordinates.astype(np.float32), shape.num_objects, 0, field="object_coordinates", index=index),
-        "object_frame_tokens": _pad_to(ex.object_frame_tokens, shape.num_objects, pad, field="object_frame_tokens", index=index),
-        "visual_token_ids": _pad_to(ex.visual_token_ids, shape.num_objects, pad, field="visual_token_ids", index=index),
-        "language_token_ids": _pad_to(ex.language_token_ids, shape.text_length, pad, field="language_token_ids", index=index),
-    }
-    scene_mask = _pad_to(np.ones(f, np.int32), shape.num_frames, 0, field="scene", index=index)
-    object_mask = _pad_to(np.ones(n, np.int32), shape.num_objects, 0, field="objects", index=index)
-    text_mask = _pad_to(np.ones(l, np.int32), shape.text_length, 0, field="text", index=index)
-    row["global_attention_mask"] = np.concatenate([np.zeros_like(scene_mask), np.zeros_like(object_mask), text_mask])
-
-    labels = _pad_to(ex.target_token_ids, shape.target_length, IGNORE_LABEL, field="target_token_ids", index=index)
-    decoder_input_ids = np.concatenate([[start_id], labels[:-1]])
-    row["labels"] = labels
-    row["decoder_input_ids"] = np.where(decoder_input_ids == IGNORE_LABEL, pad, decoder_input_ids)
-    row["decoder_attention_mask"] = _pad_to(np.ones(t, np.int32), shape.target_length, 0, field="target", index=index)
-    row["task_id"] = np.asarray(task_id(ex.task))
-
-    if use_3d:
-        encoder_ids = np.concatenate(
-            [
-                _pad_to(ex.scene_temporal_ids, shape.num_frames, 0, field="scene_temporal_ids", index=index),
-                _pad_to(ex.object_temporal_ids, shape.num_objects, 0, field="object_temporal_ids", index=index),
-                -text_mask,  # real text tokens have temporal id -1
-            ]
-        )
-        target_ids = _pad_to(ex.target_temporal_ids, shape.target_length, 0, field="target_temporal_ids", index=index)
-        row["attention_mask"] = temporal_attention_mask(encoder_ids, encoder_ids)
-        row["decoder_encoder_attention_mask"] = temporal_attention_mask(target_ids, encoder_ids)
-    else:
-        row["attention_mask"] = np.concatenate([scene_mask, object_mask, text_mask])
-    return {k: np.asarray(v, np.float32 if k in FLOAT_FIELDS else np.int32) for k, v in row.items()}
-
-
-def _filler_row(template: Mapping[str, np.ndarray] | None, shape: BatchShape, start_id: int, use_3d: bool) -> dict:
-    """A row with nothing real in it: zero masks, pad ids and ignored labels."""
-    if template is None:
-        raise ValueError("cannot collate an empty list of examples")
-    row = {}
-    for key, value in template.items():
-        if key in FLOAT_FIELDS or key.endswith("mask"):
-            row[key] = np.zeros_like(value)
-        elif key == "labels":
-            row[key] = np.full_like(value, IGNORE_LABEL)
-        elif key == "task_id":
-            row[key] = np.asarray(FILLER_TASK_ID, np.int32)
-        else:
-            row[key] = np.full_like(value, vocabulary.PAD_ID)
-    row["decoder_input_ids"][0] = start_id
-    return row
 
 
 def synthetic_examples(
@@ -278,18 +304,3 @@ def _random_sentence(rng: np.random.Generator, max_length: int, vocab_size: int)
 def synthetic_batch(shape: BatchShape, *, seed: int = 0, **kwargs) -> dict[str, np.ndarray]:
     """One collated batch of `synthetic_examples`."""
     return collate(synthetic_examples(shape.batch_size, shape, seed=seed, **kwargs), shape)
-
-
-def filler_batch(
-    template: EncodedExample,
-    shape: BatchShape,
-    *,
-    decoder_start_token_id: int = vocabulary.EOS_ID,
-) -> dict[str, np.ndarray]:
-    """A batch of filler rows only, with the keys and shapes `collate([template], shape)` has.
-
-    For a process with nothing left to read while others still have examples (evaluation).
-    """
-    use_3d = template.uses_temporal_masks
-    row = _filler_row(_collate_row(template, shape, 0, decoder_start_token_id, use_3d), shape, decoder_start_token_id, use_3d)
-    return {key: np.stack([value] * shape.batch_size) for key, value in row.items()}
