@@ -49,8 +49,9 @@ def test_decoder_inputs_are_the_labels_shifted_right(examples):
         np.testing.assert_array_equal(batch["labels"][i, :t], ex.target_token_ids)
         assert (batch["labels"][i, t:] == IGNORE_LABEL).all()
         assert batch["decoder_input_ids"][i, 0] == vocabulary.EOS_ID
-        np.testing.assert_array_equal(batch["decoder_input_ids"][i, 1:t], ex.target_token_ids[:-1])
-        assert (batch["decoder_input_ids"][i, t:] == vocabulary.PAD_ID).all()
+        # shift_right(labels) with -100 -> pad, as the original: position t holds </s>.
+        np.testing.assert_array_equal(batch["decoder_input_ids"][i, 1 : t + 1], ex.target_token_ids[: SHAPE.target_length - 1])
+        assert (batch["decoder_input_ids"][i, t + 1 :] == vocabulary.PAD_ID).all()
         assert batch["decoder_attention_mask"][i].sum() == t
         assert batch["task_id"][i] == task_id(ex.task)
 
