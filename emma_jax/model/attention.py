@@ -78,6 +78,16 @@ def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, al
     return jnp.einsum("bhqk,bkhd->bqhd", probs, value)
 
 
+def cached_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
+    """`dot_product_attention` over a decoding cache laid out heads-first: key/value (B, H, K, dh).
+
+    The heads-first layout lets each step read the cache without transposing it.
+    """
+    scores = jnp.einsum("bqhd,bhkd->bhqk", query, key, preferred_element_type=jnp.float32)
+    probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
+    return jnp.einsum("bhqk,bhkd->bqhd", probs, value)
+
+
 def longformer_attention(
     local_qkv: tuple[jax.Array, jax.Array, jax.Array],
     global_qkv: tuple[jax.Array, jax.Array, jax.Array],

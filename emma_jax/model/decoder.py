@@ -2,7 +2,8 @@
 
 With `decode=True` the decoder runs incrementally on a `cache` collection: each self-attention
 keeps a key/value cache of `max_decode_length` positions, each cross-attention caches the
-projected encoder states on its first call, and the decoder keeps one `cache_index`.
+projected encoder states on its first call (both heads-first, (B, H, length, dh), with the
+batch axis first, or second under `scan_layers`), and the decoder keeps one `cache_index`.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 
 from emma_jax.configs import EmmaConfig
-from emma_jax.model.attention import dot_product_attention
+from emma_jax.model.attention import cached_attention, dot_product_attention
 from emma_jax.model.layers import (
     EMBED,
     POSITIONS,
@@ -46,31 +47,34 @@ class DecoderAttention(nn.Module):
         heads, head_dim = cfg.decoder_attention_heads, cfg.decoder_head_dim
         project = lambda name, h: head_projection(heads, head_dim, name=name, **kw)(h)
         query = project("q_proj", y) * head_dim**-0.5
-        if self.is_cross_attention:
-            key, value = self._cross_key_value(project, keys_from)
+        keys_from = keys_from if self.is_cross_attention else y
+        if not self.decode:
+            key, value = project("k_proj", keys_from), project("v_proj", keys_from)
+            out = dot_product_attention(query, key, value, allowed)
+        elif self.is_cross_attention:
+            out = cached_attention(query, *self._cached_cross_key_value(project, keys_from), allowed)
         else:
-            key, value = project("k_proj", y), project("v_proj", y)
-            if self.decode:
-                key, value = self._append_to_cache(key, value, cache_index)
-        out = dot_product_attention(query, key, value, allowed)
+            key, value = self._append_to_cache(project("k_proj", y), project("v_proj", y), cache_index)
+            out = cached_attention(query, key, value, allowed)
         return output_projection(cfg.d_model, name="out_proj", **kw)(out)
 
-    def _cross_key_value(self, project, encoder_states):
-        if not self.decode:
-            return project("k_proj", encoder_states), project("v_proj", encoder_states)
+    def _cached_cross_key_value(self, project, encoder_states):
+        """Encoder keys/values, projected on the first decoding call and cached (B, H, S, dh)."""
         if not self.has_variable("cache", "cross_key"):
-            self.put_variable("cache", "cross_key", project("k_proj", encoder_states))
-            self.put_variable("cache", "cross_value", project("v_proj", encoder_states))
+            heads_first = lambda x: jnp.swapaxes(x, 1, 2)
+            self.put_variable("cache", "cross_key", heads_first(project("k_proj", encoder_states)))
+            self.put_variable("cache", "cross_value", heads_first(project("v_proj", encoder_states)))
         return self.get_variable("cache", "cross_key"), self.get_variable("cache", "cross_value")
 
     def _append_to_cache(self, key, value, cache_index):
+        """Write this call's keys/values at `cache_index` of the (B, H, max_len, dh) cache."""
         batch, _, heads, head_dim = key.shape
-        shape = (batch, self.max_decode_length, heads, head_dim)
+        shape = (batch, heads, self.max_decode_length, head_dim)
         cached_key = self.variable("cache", "cached_key", jnp.zeros, shape, key.dtype)
         cached_value = self.variable("cache", "cached_value", jnp.zeros, shape, value.dtype)
-        start = (0, cache_index, 0, 0)
-        cached_key.value = jax.lax.dynamic_update_slice(cached_key.value, key, start)
-        cached_value.value = jax.lax.dynamic_update_slice(cached_value.value, value, start)
+        start = (0, 0, cache_index, 0)
+        cached_key.value = jax.lax.dynamic_update_slice(cached_key.value, jnp.swapaxes(key, 1, 2), start)
+        cached_value.value = jax.lax.dynamic_update_slice(cached_value.value, jnp.swapaxes(value, 1, 2), start)
         return cached_key.value, cached_value.value
 
 

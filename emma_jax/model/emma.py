@@ -262,14 +262,3 @@ def dummy_inputs(
 def init_variables(model: Emma, rng: jax.Array, **sizes) -> dict:
     """Boxed (logically partitioned) variables of `model`, from `dummy_inputs`."""
     return model.init(rng, **dummy_inputs(model.config, **sizes))
-
-
-def gather_cache_rows(cache: dict, rows: jax.Array, *, scan_layers: bool = False) -> dict:
-    """Select batch rows of a decoding cache (beam reordering); `cache_index` is shared."""
-
-    def take(path, leaf):
-        if path[-1].key == "cache_index":
-            return leaf
-        return jnp.take(leaf, rows, axis=1 if scan_layers else 0)
-
-    return jax.tree_util.tree_map_with_path(take, cache)
