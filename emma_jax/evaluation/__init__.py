@@ -1,0 +1,1 @@
+"""Decoding (greedy and beam search on a KV cache), task metrics and generation-based evaluation."""

@@ -1,0 +1,491 @@
+"""Greedy and beam-search decoding written for XLA, with the semantics of HF 4.18 `generate`.
+
+The encoder runs once; the decoder runs incrementally on a fixed-size key/value cache
+(`Emma.decode(decode=True)`); the loop is a `lax.while_loop` inside one `jit`, so each
+(batch shape, `DecodingConfig`) pair compiles once. A decoding produces `max_length` token
+slots: the decoder prefix (by default the start token 2), then generated tokens, `</s>`,
+and pads.
+
+Per step the logits are processed as the original's logits processors do: `</s>` is forbidden
+while the sequence is shorter than `min_length`, `forbidden_token_ids` are never chosen, and
+an optional per-step allowed-token mask (row k constrains the k-th generated token) restricts
+the first tokens, e.g. to the contextual-routing `<act>|<search>` × match-token pairs. Beam
+search scores a finished hypothesis as `sum_logprob / length ** length_penalty`, the length
+counting the start token and the prefix but not `</s>`, and stops a row as HF 4.18 does
+(`early_stopping=False`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax.linen import meta
+
+from emma_jax import vocabulary
+from emma_jax.model import Emma
+from emma_jax.model.emma import init_variables
+
+ENCODER_FIELDS = (
+    "scene_features",
+    "scene_coordinates",
+    "scene_frame_tokens",
+    "object_features",
+    "object_coordinates",
+    "object_frame_tokens",
+    "visual_token_ids",
+    "language_token_ids",
+    "attention_mask",
+    "global_attention_mask",
+)
+_NEG_INF = -jnp.inf
+_INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)
+_SELF_CACHE_LEAVES = ("cached_key", "cached_value")
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodingConfig:
+    """Static decoding settings (part of the compilation key).
+
+    `max_length` is the total decoder length, start token and prefix included, as HF's;
+    `min_length` counts the same way.
+    """
+
+    max_length: int = 20
+    min_length: int = 0
+    num_beams: int = 1
+    length_penalty: float = 1.0
+    eos_token_id: int = vocabulary.EOS_ID
+    pad_token_id: int = vocabulary.PAD_ID
+    decoder_start_token_id: int = vocabulary.EOS_ID
+
+    def __post_init__(self):
+        if self.max_length < 2:
+            raise ValueError(f"max_length must be at least 2 (start token + one new token), got {self.max_length}")
+        if self.num_beams < 1:
+            raise ValueError(f"num_beams must be at least 1, got {self.num_beams}")
+        if not 0 <= self.min_length <= self.max_length:
+            raise ValueError(f"min_length {self.min_length} must lie in 0..max_length ({self.max_length})")
+
+
+class DecodeOutput(NamedTuple):
+    tokens: jax.Array  # (B, max_length) int32: prefix, generated tokens, </s>, pads
+    scores: jax.Array  # (B,) float32: greedy sum of log-probs; beam: the length-normalised score
+
+
+# --- constraints ------------------------------------------------------------------------
+
+def allowed_token_mask(vocab_size: int, allowed_per_step: Sequence[Sequence[int]]) -> np.ndarray:
+    """(K, V) bool: row k allows exactly the ids of `allowed_per_step[k]` at generated step k."""
+    mask = np.zeros((len(allowed_per_step), vocab_size), bool)
+    for k, ids in enumerate(allowed_per_step):
+        ids = list(ids)
+        if not ids or min(ids) < 0 or max(ids) >= vocab_size:
+            raise ValueError(f"step {k}: allowed ids {ids} must be non-empty and within 0..{vocab_size - 1}")
+        mask[k, ids] = True
+    return mask
+
+
+def contextual_routing_first_tokens(variant: str = "cr") -> list[list[int]]:
+    """`<s>`, then `<act>`/`<search>`, then a match token: the CR policy's forced opening."""
+    vocab = vocabulary.variant(variant)
+    return [
+        [vocabulary.BOS_ID],
+        [vocab.token_id("<act>"), vocab.token_id("<search>")],
+        [vocab.token_id(t) for t in vocabulary.CR_TOKENS[2:]],
+    ]
+
+
+def process_logits(
+    logits: jax.Array,
+    length: jax.Array,
+    *,
+    config: DecodingConfig,
+    prefix_length: int,
+    forbidden: jax.Array,
+    allowed: jax.Array,
+) -> jax.Array:
+    """Logits (N, V) of the token at position `length` with disallowed tokens set to -inf.
+
+    `forbidden` (V,) bool; `allowed` (N, K, V) bool, row k applying to position prefix_length + k.
+    """
+    vocab = logits.shape[-1]
+    banned = forbidden[None, :]
+    banned = banned | ((length < config.min_length) & (jnp.arange(vocab) == config.eos_token_id))[None, :]
+    steps = allowed.shape[1]
+    if steps:
+        k = length - prefix_length
+        row = jnp.take(allowed, jnp.clip(k, 0, steps - 1), axis=1)
+        banned = banned | ((k < steps) & ~row)
+    return jnp.where(banned, _NEG_INF, logits)
+
+
+# --- validation -------------------------------------------------------------------------
+
+def _flat_shapes(tree: Mapping[str, Any], prefix: str = "") -> dict[str, tuple[int, ...]]:
+    out = {}
+    for name, value in tree.items():
+        path = f"{prefix}{name}"
+        if isinstance(value, Mapping):
+            out.update(_flat_shapes(value, path + "/"))
+        else:
+            out[path] = tuple(value.shape)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _expected_param_shapes(model: Emma) -> dict[str, tuple[int, ...]]:
+    abstract = jax.eval_shape(lambda: init_variables(model, jax.random.key(0)))
+    shapes = _flat_shapes(meta.unbox(abstract["params"]))
+    return dict(sorted(shapes.items(), key=lambda item: (item[0].count("/"), item[0])))  # top-level first
+
+
+def check_params(params: Mapping[str, Any], model: Emma) -> None:
+    """Refuse parameters of another config, naming every mismatching parameter and its shapes."""
+    expected = _expected_param_shapes(model)
+    got = _flat_shapes(meta.unbox(params))
+    problems = [f"missing parameter {p} {s}" for p, s in expected.items() if p not in got]
+    problems += [f"unexpected parameter {p} {s}" for p, s in got.items() if p not in expected]
+    problems += [
+        f"parameter {p} has shape {got[p]}, the config expects {s}"
+        for p, s in expected.items()
+        if p in got and got[p] != s
+    ]
+    if problems:
+        cfg = model.config
+        raise ValueError(
+            f"checkpoint does not match the model config (vocab_size {cfg.vocab_size}, d_model {cfg.d_model}, "
+            f"{cfg.encoder_layers}+{cfg.decoder_layers} layers): " + "; ".join(problems[:10])
+            + (f"; … {len(problems) - 10} more" if len(problems) > 10 else "")
+        )
+
+
+# --- the jitted loops -------------------------------------------------------------------
+
+def _encode(model: Emma, params, inputs: Mapping[str, jax.Array]) -> jax.Array:
+    states, _ = model.apply({"params": params}, **inputs, method=Emma.encode)
+    return states
+
+
+def _decode_step(model: Emma, params, cache, tokens, encoder_states, encoder_mask, cross_mask, max_length):
+    """Feed `tokens` (N, t) at the cache index -> (logits of the last position (N, V), new cache)."""
+    variables = {"params": params} if cache is None else {"params": params, "cache": cache}
+    (logits, _), updated = model.apply(
+        variables,
+        tokens,
+        encoder_states,
+        encoder_mask,
+        decoder_encoder_attention_mask=cross_mask,
+        decode=True,
+        max_decode_length=max_length,
+        method=Emma.decode,
+        mutable=["cache"],
+    )
+    return logits[:, -1, :], updated["cache"]
+
+
+def _reorder_self_cache(cache, rows: jax.Array, batch_axis: int):
+    """Gather the self-attention K/V of beams `rows`; cross-attention K/V are equal across a row's beams."""
+
+    def take(path, leaf):
+        if getattr(path[-1], "key", None) in _SELF_CACHE_LEAVES:
+            return jnp.take(leaf, rows, axis=batch_axis)
+        return leaf
+
+    return jax.tree_util.tree_map_with_path(take, cache)
+
+
+class _GreedyState(NamedTuple):
+    length: jax.Array  # scalar: the position of the next token
+    tokens: jax.Array  # (B, L)
+    finished: jax.Array  # (B,)
+    scores: jax.Array  # (B,)
+    logits: jax.Array  # (B, V): logits of the token at `length`
+    cache: Any
+
+
+def _greedy_choose(state: _GreedyState, process, cfg: DecodingConfig) -> _GreedyState:
+    """Pick the argmax at `length`, write it, pad rows that had already finished."""
+    scores = jax.nn.log_softmax(process(state.logits, state.length))
+    best = jnp.argmax(scores, axis=-1).astype(jnp.int32)
+    token = jnp.where(state.finished, cfg.pad_token_id, best)
+    gained = jnp.where(state.finished, 0.0, jnp.take_along_axis(scores, best[:, None], axis=-1)[:, 0])
+    tokens = jax.lax.dynamic_update_slice(state.tokens, token[:, None], (0, state.length))
+    return state._replace(
+        length=state.length + 1,
+        tokens=tokens,
+        finished=state.finished | (token == cfg.eos_token_id),
+        scores=state.scores + gained,
+    )
+
+
+def _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process):
+    batch, prefix_length = prefix.shape
+    logits, cache = _decode_step(model, params, None, prefix, encoder_states, encoder_mask, cross_mask, config.max_length)
+    tokens = jnp.full((batch, config.max_length), config.pad_token_id, jnp.int32).at[:, :prefix_length].set(prefix)
+    state = _GreedyState(
+        jnp.asarray(prefix_length, jnp.int32), tokens, jnp.zeros(batch, bool), jnp.zeros(batch, jnp.float32), logits, cache
+    )
+    state = _greedy_choose(state, process, config)
+
+    def cond(s: _GreedyState):
+        return (s.length < config.max_length) & ~jnp.all(s.finished)
+
+    def body(s: _GreedyState):
+        last = jax.lax.dynamic_slice_in_dim(s.tokens, s.length - 1, 1, axis=1)
+        logits, cache = _decode_step(model, params, s.cache, last, encoder_states, encoder_mask, cross_mask, config.max_length)
+        return _greedy_choose(s._replace(logits=logits, cache=cache), process, config)
+
+    state = jax.lax.while_loop(cond, body, state)
+    return DecodeOutput(state.tokens, state.scores)
+
+
+def _top_k(x: jax.Array, k: int, chunk: int = 256) -> tuple[jax.Array, jax.Array]:
+    """`lax.top_k` over the last axis of (N, M), best first, ties to the lower index.
+
+    XLA:CPU lowers `top_k` inside a loop to a full sort of each row (beams × V entries), which
+    costs more than the decoder step. The k best entries lie in the k chunks with the largest
+    maxima, so one max pass, a top_k over the chunk maxima and a top_k over those k chunks do.
+    """
+    rows, width = x.shape
+    chunks = -(-width // chunk)
+    if chunks <= k:
+        return jax.lax.top_k(x, k)
+    padded = jnp.pad(x, ((0, 0), (0, chunks * chunk - width)), constant_values=_NEG_INF).reshape(rows, chunks, chunk)
+    _, best_chunks = jax.lax.top_k(padded.max(axis=-1), k)
+    best_chunks = jnp.sort(best_chunks, axis=-1)  # ascending, so equal values keep index order
+    candidates = jnp.take_along_axis(padded, best_chunks[:, :, None], axis=1).reshape(rows, k * chunk)
+    values, position = jax.lax.top_k(candidates, k)
+    index = jnp.take_along_axis(best_chunks, position // chunk, axis=1) * chunk + position % chunk
+    return values, index.astype(jnp.int32)
+
+
+class _BeamState(NamedTuple):
+    length: jax.Array  # scalar: the position of the next token
+    tokens: jax.Array  # (B, K, L) running beams
+    beam_scores: jax.Array  # (B, K) running sums of log-probs
+    hyp_tokens: jax.Array  # (B, K, L) finished hypotheses (</s> written), pads after
+    hyp_scores: jax.Array  # (B, K) their normalised scores, -inf in empty slots
+    hyp_count: jax.Array  # (B,) hypotheses kept, at most K
+    done: jax.Array  # (B,)
+    logits: jax.Array  # (B*K, V): logits of the token at `length`
+    cache: Any
+
+
+def _keep_best_hypotheses(state: _BeamState, tokens, scores, added):
+    """Merge candidate hypotheses (B, C, L)/(B, C) into the K best (HF BeamHypotheses.add)."""
+    beams = state.hyp_scores.shape[1]
+    all_scores = jnp.concatenate([state.hyp_scores, jnp.where(added, scores, _NEG_INF)], axis=1)
+    all_tokens = jnp.concatenate([state.hyp_tokens, tokens], axis=1)
+    best_scores, best = jax.lax.top_k(all_scores, beams)
+    best_tokens = jnp.take_along_axis(all_tokens, best[:, :, None], axis=1)
+    count = jnp.minimum(state.hyp_count + added.sum(axis=1), beams)
+    return best_tokens, best_scores, count
+
+
+def _beam_choose(state: _BeamState, process, config: DecodingConfig) -> tuple[_BeamState, jax.Array]:
+    """One HF 4.18 beam step at `length`: returns the new state and the chosen source beams (B, K)."""
+    batch, beams, max_length = state.tokens.shape
+    length = state.length
+    logprobs = process(jax.nn.log_softmax(state.logits), length)
+    vocab = logprobs.shape[-1]
+    scores = (logprobs.reshape(batch, beams, vocab) + state.beam_scores[:, :, None]).reshape(batch, beams * vocab)
+    top_scores, top = _top_k(scores, 2 * beams)
+    source, token = top // vocab, (top % vocab).astype(jnp.int32)
+    is_eos = token == config.eos_token_id
+    rank = jnp.arange(2 * beams)
+
+    # Finished hypotheses: an </s> among the top K candidates ends its beam.
+    normaliser = length.astype(jnp.float32) ** config.length_penalty
+    added = is_eos & (rank < beams)[None] & ~state.done[:, None]
+    finished = jnp.take_along_axis(state.tokens, source[:, :, None], axis=1)
+    finished = jnp.where(jnp.arange(max_length) == length, config.eos_token_id, finished)
+    hyp_tokens, hyp_scores, hyp_count = _keep_best_hypotheses(state, finished, top_scores / normaliser, added)
+
+    # Running beams: the first K candidates that are not </s>, in rank order.
+    choice = jnp.argsort(jnp.where(is_eos, rank + 2 * beams, rank), axis=1)[:, :beams]
+    next_scores = jnp.take_along_axis(top_scores, choice, axis=1)
+    next_source = jnp.take_along_axis(source, choice, axis=1)
+    next_token = jnp.take_along_axis(token, choice, axis=1)
+    done = state.done[:, None]
+    next_scores = jnp.where(done, 0.0, next_scores)
+    next_source = jnp.where(done, 0, next_source)
+    next_token = jnp.where(done, config.pad_token_id, next_token)
+    tokens = jnp.take_along_axis(state.tokens, next_source[:, :, None], axis=1)
+    tokens = jax.lax.dynamic_update_slice(tokens, next_token[:, :, None], (0, 0, length))
+
+    # A row is done when its K hypotheses all beat the best score still reachable now.
+    best_now = top_scores[:, 0] / normaliser
+    worst_kept = hyp_scores[:, -1]
+    done = state.done | ((hyp_count >= beams) & (worst_kept >= best_now))
+    new_state = state._replace(
+        length=length + 1,
+        tokens=tokens,
+        beam_scores=next_scores,
+        hyp_tokens=hyp_tokens,
+        hyp_scores=hyp_scores,
+        hyp_count=hyp_count,
+        done=done,
+    )
+    return new_state, next_source
+
+
+def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis):
+    beams = config.num_beams
+    batch, prefix_length = prefix.shape
+    expand = lambda x: None if x is None else jnp.repeat(x, beams, axis=0)
+    encoder_states, encoder_mask, cross_mask = expand(encoder_states), expand(encoder_mask), expand(cross_mask)
+    logits, cache = _decode_step(
+        model, params, None, expand(prefix), encoder_states, encoder_mask, cross_mask, config.max_length
+    )
+    tokens = jnp.full((batch, beams, config.max_length), config.pad_token_id, jnp.int32)
+    tokens = tokens.at[:, :, :prefix_length].set(prefix[:, None, :])
+    state = _BeamState(
+        length=jnp.asarray(prefix_length, jnp.int32),
+        tokens=tokens,
+        beam_scores=jnp.full((batch, beams), _INITIAL_BEAM_SCORE, jnp.float32).at[:, 0].set(0.0),
+        hyp_tokens=jnp.full_like(tokens, config.pad_token_id),
+        hyp_scores=jnp.full((batch, beams), _NEG_INF, jnp.float32),
+        hyp_count=jnp.zeros(batch, jnp.int32),
+        done=jnp.zeros(batch, bool),
+        logits=logits,
+        cache=cache,
+    )
+    row_offsets = (jnp.arange(batch) * beams)[:, None]
+
+    def advance(s: _BeamState) -> _BeamState:
+        s, source = _beam_choose(s, process, config)
+        return s._replace(cache=_reorder_self_cache(s.cache, (row_offsets + source).reshape(-1), batch_axis))
+
+    def cond(s: _BeamState):
+        return (s.length < config.max_length) & ~jnp.all(s.done)
+
+    def body(s: _BeamState):
+        last = jax.lax.dynamic_slice_in_dim(s.tokens, s.length - 1, 1, axis=2).reshape(batch * beams, 1)
+        logits, cache = _decode_step(model, params, s.cache, last, encoder_states, encoder_mask, cross_mask, config.max_length)
+        return advance(s._replace(logits=logits, cache=cache))
+
+    state = jax.lax.while_loop(cond, body, advance(state))
+
+    # Rows still open at max_length add their running beams, then the best hypothesis wins.
+    final_scores = state.beam_scores / state.length.astype(jnp.float32) ** config.length_penalty
+    open_rows = jnp.broadcast_to(~state.done[:, None], final_scores.shape)
+    hyp_tokens, hyp_scores, _ = _keep_best_hypotheses(state, state.tokens, final_scores, open_rows)
+    return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
+
+
+@functools.partial(jax.jit, static_argnames=("model", "config", "prefix_length", "search"))
+def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, *, config, prefix_length, search):
+    encoder_states = _encode(model, params, inputs)
+    encoder_mask = inputs["attention_mask"]
+    if encoder_mask.ndim == 3:
+        # The decoder then reads only the 3-D `cross_mask`; a (B, S) stand-in keeps beam expansion small.
+        encoder_mask = jnp.ones(encoder_mask.shape[:2], encoder_mask.dtype)
+    if search == "beam":
+        allowed = jnp.repeat(allowed, config.num_beams, axis=0)
+    process = functools.partial(process_logits, config=config, prefix_length=prefix_length, forbidden=forbidden, allowed=allowed)
+    if search == "greedy":
+        return _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process)
+    return _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, 1 if model.scan_layers else 0)
+
+
+# --- the host-side entry point ----------------------------------------------------------
+
+def _cross_mask_rows(mask: np.ndarray, max_length: int) -> np.ndarray:
+    """A 3-D (B, T, S) decoder-encoder mask with exactly `max_length` rows.
+
+    Rows past T repeat the last row: a generated token beyond the known targets sees what the
+    last one saw.
+    """
+    if mask.shape[1] >= max_length:
+        return mask[:, :max_length]
+    extra = np.repeat(mask[:, -1:], max_length - mask.shape[1], axis=1)
+    return np.concatenate([mask, extra], axis=1)
+
+
+def _decoder_prefix(prefix: np.ndarray | None, batch_size: int, config: DecodingConfig, vocab_size: int) -> np.ndarray:
+    """The (B, P) prefix, refused when it leaves no room under `max_length` (which counts it)."""
+    if prefix is None:
+        return np.full((batch_size, 1), config.decoder_start_token_id, np.int32)
+    prefix = np.asarray(prefix, np.int32)
+    if prefix.ndim != 2 or prefix.shape[0] != batch_size or prefix.shape[1] == 0:
+        raise ValueError(f"decoder_prefix must be (batch {batch_size}, P >= 1), got shape {prefix.shape}")
+    if prefix.shape[1] >= config.max_length:
+        raise ValueError(
+            f"decoder prefix of {prefix.shape[1]} tokens leaves no room under max_length {config.max_length} "
+            "(max_length counts the prefix); raise max_length or shorten the prefix"
+        )
+    if np.any((prefix < 0) | (prefix >= vocab_size)):
+        raise ValueError(f"decoder_prefix holds ids outside 0..{vocab_size - 1}")
+    return prefix
+
+
+def _forbidden_mask(token_ids: Sequence[int], vocab_size: int) -> np.ndarray:
+    ids = np.asarray(list(token_ids), np.int64)
+    if np.any((ids < 0) | (ids >= vocab_size)):
+        raise ValueError(f"forbidden_token_ids must lie within 0..{vocab_size - 1}, got {sorted(ids.tolist())}")
+    mask = np.zeros(vocab_size, bool)
+    mask[ids] = True
+    return mask
+
+
+def _allowed_mask(allowed: np.ndarray | None, batch_size: int, vocab_size: int) -> np.ndarray:
+    """(B, K, V) bool from None, (K, V) or (B, K, V)."""
+    allowed = np.zeros((0, vocab_size), bool) if allowed is None else np.asarray(allowed, bool)
+    if allowed.ndim == 2:
+        allowed = np.broadcast_to(allowed[None], (batch_size,) + allowed.shape)
+    if allowed.ndim != 3 or allowed.shape[0] != batch_size or allowed.shape[2] != vocab_size:
+        raise ValueError(f"allowed_tokens must be (K, {vocab_size}) or ({batch_size}, K, {vocab_size}), got {allowed.shape}")
+    return allowed
+
+
+def generate(
+    model: Emma,
+    params: Mapping[str, Any],
+    batch: Mapping[str, Any],
+    config: DecodingConfig,
+    *,
+    decoder_prefix: np.ndarray | None = None,
+    forbidden_token_ids: Sequence[int] = (),
+    allowed_tokens: np.ndarray | None = None,
+    search: str | None = None,
+) -> DecodeOutput:
+    """Decode a batch (the batch contract's encoder fields; other keys are ignored).
+
+    decoder_prefix: (B, P) ids every row continues from (the agent's previous actions, starting
+        with the start token); default the start token alone. `config.max_length` counts it.
+    forbidden_token_ids: ids never generated.
+    allowed_tokens: (K, V) or (B, K, V) bool; row k lists the ids allowed as the k-th generated token.
+    search: "greedy" or "beam"; by default greedy for one beam, as HF chooses.
+    """
+    search = search or ("greedy" if config.num_beams == 1 else "beam")
+    if search not in ("greedy", "beam") or (search == "greedy" and config.num_beams != 1):
+        raise ValueError(f"search must be 'beam', or 'greedy' with num_beams 1; got {search!r} with {config.num_beams} beams")
+    positions = model.config.max_decoder_position_embeddings
+    if config.max_length > positions:
+        raise ValueError(f"max_length {config.max_length} exceeds the model's {positions} decoder positions")
+    vocab_size = model.config.vocab_size
+    inputs = {name: jnp.asarray(batch[name]) for name in ENCODER_FIELDS}
+    batch_size = inputs["language_token_ids"].shape[0]
+    prefix = _decoder_prefix(decoder_prefix, batch_size, config, vocab_size)
+    cross_mask = batch.get("decoder_encoder_attention_mask")
+    if inputs["attention_mask"].ndim == 3 and cross_mask is None:
+        raise ValueError("a 3-D attention_mask needs a decoder_encoder_attention_mask (B, T, S)")
+    if cross_mask is not None:
+        cross_mask = jnp.asarray(_cross_mask_rows(np.asarray(cross_mask), config.max_length))
+    return _generate(
+        model,
+        params,
+        inputs,
+        jnp.asarray(prefix),
+        cross_mask,
+        jnp.asarray(_forbidden_mask(forbidden_token_ids, vocab_size)),
+        jnp.asarray(_allowed_mask(allowed_tokens, batch_size, vocab_size)),
+        config=config,
+        prefix_length=int(prefix.shape[1]),
+        search=search,
+    )

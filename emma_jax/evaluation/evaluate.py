@@ -1,0 +1,243 @@
+"""Generation-based evaluation: decode batches, score every task, write the results to a workdir.
+
+`decode_batches` runs `decoding.generate` over batches of the batch contract and keeps, per real
+row, what the metrics need; `score` applies each task's metric from `metrics`; `write_report`
+puts per-task metrics in JSON and TensorBoard and a readable sample of predictions beside their
+inputs. `PeriodicEvaluator` is the hook a training loop calls every N steps.
+
+References beyond the batch's `labels` (the ten VQA answers, all captions of an image, a
+grounding box) come in as one mapping per row: {"answers": [...]}, {"captions": [...]},
+{"box": (x1, y1, x2, y2)}. Without them the decoded label is the one reference, and a grounding
+target is the box of the object its `<vis_token_n>` names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from emma_jax import vocabulary
+from emma_jax.data.batch import FILLER_TASK_ID, TASK_NAMES, BatchShape, EncodedExample, collate
+from emma_jax.evaluation import decoding, metrics
+from emma_jax.model import Emma
+
+logger = logging.getLogger(__name__)
+TextDecoder = Callable[[Sequence[int]], str]
+
+
+def ids_to_text(ids: Sequence[int]) -> str:
+    """A tokenizer-free rendering: special tokens by name, other ids as `#id`."""
+    names = vocabulary.SPECIAL_TOKENS
+    return " ".join(names[t] if 0 <= t < len(names) else f"#{t}" for t in map(int, ids))
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodedExample:
+    """One evaluated row: ids and text of prediction and target, its input text and references."""
+
+    task: str
+    predicted_ids: tuple[int, ...]  # the generated row, start token first
+    target_ids: tuple[int, ...]  # the labels row
+    prediction: str  # decoded content tokens
+    target: str
+    input_text: str
+    references: Mapping[str, Any]
+    predicted_box: tuple[float, ...] | None = None  # grounding tasks only
+    target_box: tuple[float, ...] | None = None
+
+
+def _box(value) -> tuple[float, ...] | None:
+    return None if value is None else tuple(float(v) for v in value)
+
+
+def _row_example(batch: Mapping[str, np.ndarray], i: int, tokens: np.ndarray, decode_text: TextDecoder,
+                 references: Mapping[str, Any]) -> DecodedExample:
+    task = TASK_NAMES[int(batch["task_id"][i])]
+    predicted, target = tuple(int(t) for t in tokens[i]), tuple(int(t) for t in batch["labels"][i])
+    text = batch["language_token_ids"][i][batch["language_token_ids"][i] != vocabulary.PAD_ID]
+    boxes = {}
+    if task == "visual_grounding":
+        objects = (batch["visual_token_ids"][i], batch["object_frame_tokens"][i], batch["object_coordinates"][i])
+        boxes["predicted_box"] = _box(metrics.predicted_box(predicted, *objects))
+        boxes["target_box"] = _box(references.get("box", metrics.predicted_box(target, *objects)))
+    return DecodedExample(
+        task=task,
+        predicted_ids=predicted,
+        target_ids=target,
+        prediction=decode_text(metrics.content_tokens(predicted)),
+        target=decode_text(metrics.content_tokens(target)),
+        input_text=decode_text(text.tolist()),
+        references=dict(references),
+        **boxes,
+    )
+
+
+def batches_from_examples(examples: Sequence[EncodedExample], shape: BatchShape) -> list[dict[str, np.ndarray]]:
+    """Each example exactly once, in order; the last batch is topped up with filler rows."""
+    size = shape.batch_size
+    return [collate(examples[k : k + size], shape) for k in range(0, len(examples), size)]
+
+
+def decode_batches(
+    model: Emma,
+    params: Any,
+    batches: Iterable[Mapping[str, np.ndarray]],
+    config: decoding.DecodingConfig,
+    *,
+    decode_text: TextDecoder = ids_to_text,
+    references: Iterable[Sequence[Mapping[str, Any]]] | None = None,
+) -> list[DecodedExample]:
+    """Decode every batch and collect its real rows (filler rows, task_id -1, are skipped)."""
+    examples = []
+    batches = list(batches)
+    per_batch = list(references) if references is not None else [None] * len(batches)
+    if len(per_batch) != len(batches):
+        raise ValueError(f"{len(per_batch)} reference lists for {len(batches)} batches")
+    for batch, refs in zip(batches, per_batch):
+        tokens = np.asarray(decoding.generate(model, params, batch, config).tokens)
+        for i in np.flatnonzero(np.asarray(batch["task_id"]) != FILLER_TASK_ID):
+            examples.append(_row_example(batch, int(i), tokens, decode_text, refs[i] if refs else {}))
+    return examples
+
+
+def task_scores(task: str, examples: Sequence[DecodedExample]) -> dict[str, float]:
+    """The metrics of one task over its examples (raises `EmptyEvaluationError` on none)."""
+    predictions = [e.prediction for e in examples]
+    if task == "vqa":
+        answers = [e.references.get("answers", [e.target]) for e in examples]
+        return {"accuracy": metrics.vqa_accuracy(predictions, answers)}
+    if task in ("captioning", "dense_captioning"):
+        return metrics.captioning_scores(predictions, [e.references.get("captions", [e.target]) for e in examples])
+    if task == "itm":
+        return {"accuracy": metrics.accuracy(predictions, [e.target for e in examples])}
+    if task == "visual_grounding":
+        # A row whose target names no object cannot be matched: it counts as a miss.
+        predicted = [None if None in (e.predicted_box, e.target_box) else np.asarray(e.predicted_box) for e in examples]
+        targets = [np.zeros(4) if e.target_box is None else np.asarray(e.target_box) for e in examples]
+        return {"accuracy_iou_0.5": metrics.grounding_accuracy(predicted, targets)}
+    predicted_ids, target_ids = [e.predicted_ids for e in examples], [e.target_ids for e in examples]
+    if task == "contextual_routing":
+        return metrics.contextual_routing_scores(predicted_ids, target_ids)
+    return {"exact_match": metrics.exact_match(predicted_ids, target_ids)}
+
+
+@dataclasses.dataclass
+class EvalReport:
+    """Per-task metrics and counts of one evaluation, and a readable sample of its rows."""
+
+    split: str
+    step: int | None
+    metrics: dict[str, dict[str, float]]
+    counts: dict[str, int]
+    samples: list[DecodedExample]
+
+    @property
+    def num_examples(self) -> int:
+        return sum(self.counts.values())
+
+    def scalars(self, prefix: str = "eval") -> dict[str, float]:
+        """Flat {prefix/split/task/metric: value}, plus the example count."""
+        out = {f"{prefix}/{self.split}/num_examples": float(self.num_examples)}
+        for task, values in self.metrics.items():
+            out.update({f"{prefix}/{self.split}/{task}/{name}": value for name, value in values.items()})
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        out = {"split": self.split, "step": self.step, "num_examples": self.num_examples,
+               "counts": self.counts, "metrics": self.metrics}
+        if not self.num_examples:
+            out["note"] = f"split {self.split!r} has no examples; nothing was scored"
+        return out
+
+
+def score(examples: Sequence[DecodedExample], *, split: str = "validation", step: int | None = None,
+          samples_per_task: int = 5) -> EvalReport:
+    """Group by task and score; an empty split gives a report that says so (no metrics)."""
+    by_task: dict[str, list[DecodedExample]] = {}
+    for e in examples:
+        by_task.setdefault(e.task, []).append(e)
+    if not by_task:
+        logger.warning("evaluation split %r has no examples; nothing was scored", split)
+    scores = {task: task_scores(task, rows) for task, rows in sorted(by_task.items())}
+    samples = [e for _, rows in sorted(by_task.items()) for e in rows[:samples_per_task]]
+    return EvalReport(split, step, scores, {t: len(r) for t, r in sorted(by_task.items())}, samples)
+
+
+def evaluate(
+    model: Emma,
+    params: Any,
+    batches: Iterable[Mapping[str, np.ndarray]],
+    config: decoding.DecodingConfig,
+    *,
+    split: str = "validation",
+    step: int | None = None,
+    decode_text: TextDecoder = ids_to_text,
+    references: Iterable[Sequence[Mapping[str, Any]]] | None = None,
+    samples_per_task: int = 5,
+) -> EvalReport:
+    """`decode_batches`, then `score`."""
+    examples = decode_batches(model, params, batches, config, decode_text=decode_text, references=references)
+    return score(examples, split=split, step=step, samples_per_task=samples_per_task)
+
+
+def _sample_text(e: DecodedExample) -> str:
+    lines = [f"[{e.task}]", f"  input:      {e.input_text}", f"  target:     {e.target}", f"  prediction: {e.prediction}"]
+    if e.task == "visual_grounding":
+        lines.append(f"  boxes:      predicted {e.predicted_box}, target {e.target_box}")
+    lines += [f"  {k}: {v}" for k, v in e.references.items()]
+    return "\n".join(lines)
+
+
+def write_report(report: EvalReport, workdir: str | os.PathLike, *, summary_writer=None) -> dict[str, str]:
+    """Write `eval/<split>_step<N>.json`, `..._samples.txt` and TensorBoard scalars; returns the paths.
+
+    `summary_writer` is a tensorboardX SummaryWriter to reuse; by default one is opened on
+    `<workdir>/tensorboard` for this call.
+    """
+    directory = os.path.join(os.fspath(workdir), "eval")
+    os.makedirs(directory, exist_ok=True)
+    stem = os.path.join(directory, f"{report.split}_step{report.step if report.step is not None else 'final'}")
+    paths = {"metrics": stem + ".json", "samples": stem + "_samples.txt"}
+    with open(paths["metrics"], "w") as f:
+        json.dump(report.to_json(), f, indent=1)
+    with open(paths["samples"], "w") as f:
+        f.write("\n\n".join(_sample_text(e) for e in report.samples) or "(no examples)")
+        f.write("\n")
+    writer = summary_writer
+    if writer is None:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(os.fspath(workdir), "tensorboard"), filename_suffix=".eval")
+    for name, value in report.scalars().items():
+        writer.add_scalar(name, value, report.step or 0)
+    writer.flush()
+    if summary_writer is None:
+        writer.close()
+    return paths
+
+
+class PeriodicEvaluator:
+    """`evaluator(step, params)` evaluates and writes every `every_n_steps` steps (else returns None)."""
+
+    def __init__(self, model: Emma, batches: Sequence[Mapping[str, np.ndarray]], config: decoding.DecodingConfig,
+                 workdir: str | os.PathLike, every_n_steps: int, *, split: str = "validation",
+                 decode_text: TextDecoder = ids_to_text, summary_writer=None):
+        if every_n_steps < 1:
+            raise ValueError(f"every_n_steps must be at least 1, got {every_n_steps}")
+        self.model, self.batches, self.config = model, list(batches), config
+        self.workdir, self.every_n_steps, self.split = workdir, every_n_steps, split
+        self.decode_text, self.summary_writer = decode_text, summary_writer
+
+    def __call__(self, step: int, params: Any) -> EvalReport | None:
+        if step % self.every_n_steps:
+            return None
+        report = evaluate(self.model, params, self.batches, self.config, split=self.split, step=step,
+                          decode_text=self.decode_text)
+        write_report(report, self.workdir, summary_writer=self.summary_writer)
+        logger.info("step %d eval: %s", step, json.dumps(report.metrics))
+        return report

@@ -1,0 +1,125 @@
+"""Decoding speed: new tokens per second of jitted greedy and beam search, compile time apart.
+
+    python launch/benchmark_decoding.py --models=emma-small,emma-base --repeats=5
+
+Each case decodes `--new_tokens` tokens per row (min_length = max_length, so no row stops
+early) from random weights, on inputs of one frame (scene + `--objects` objects) and
+`--text_tokens` text tokens. Tokens/s counts the rows' new tokens (batch × new_tokens, beams
+not multiplied) over the wall time of one whole `generate` call, encoder included: the median
+call, and the fastest (`tokens_per_s_best`, the least disturbed by other load).
+`loop_tokens_per_s` isolates the decoding loop: the tokens after the first over the median call
+minus the median call that generates one token (encoder, cache prefill and one step). Prints one
+JSON line per case and, with --output, writes them all to a JSON file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import statistics
+import time
+
+from absl import app, flags
+
+import jax
+import numpy as np
+from flax.linen import meta
+
+from emma_jax import vocabulary
+from emma_jax.configs import get_preset
+from emma_jax.evaluation import decoding
+from emma_jax.model import Emma
+from emma_jax.model.emma import dummy_inputs, init_variables
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("models", ["emma-small", "emma-base"], "presets to time")
+flags.DEFINE_list("cases", ["1x1", "1x5", "16x1"], "batch x beams")
+flags.DEFINE_integer("new_tokens", 20, "tokens generated per row")
+flags.DEFINE_integer("objects", 36, "objects in the one frame")
+flags.DEFINE_integer("text_tokens", 40, "text tokens")
+flags.DEFINE_integer("repeats", 5, "timed calls after the compiling one")
+flags.DEFINE_string("output", None, "JSON file for the results")
+
+
+def random_params(model: Emma, seed: int = 0) -> dict:
+    """Random weights of the model's shapes (numpy, no init compilation)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda: meta.unbox(init_variables(model, jax.random.key(0))["params"]))
+    return jax.tree.map(lambda s: (rng.standard_normal(s.shape) * model.config.init_std).astype(np.float32), shapes)
+
+
+def benchmark_inputs(model: Emma, batch_size: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """One frame of random features and random text, every position real."""
+    rng = np.random.default_rng(seed)
+    inputs = dummy_inputs(
+        model.config, batch_size=batch_size, num_frames=1, num_objects=FLAGS.objects, text_length=FLAGS.text_tokens
+    )
+    for name in ("scene_features", "object_features"):
+        inputs[name] = rng.uniform(0, 2, inputs[name].shape).astype(np.float32)
+    inputs["object_coordinates"] = np.sort(rng.uniform(0, 1, inputs["object_coordinates"].shape), axis=-1).astype(np.float32)
+    inputs["visual_token_ids"] = np.broadcast_to(
+        vocabulary.FIRST_VIS_TOKEN_ID + np.arange(FLAGS.objects, dtype=np.int32), inputs["visual_token_ids"].shape
+    ).copy()
+    inputs["language_token_ids"] = rng.integers(
+        vocabulary.NUM_SPECIAL_TOKENS, model.config.vocab_size, inputs["language_token_ids"].shape
+    ).astype(np.int32)
+    return inputs
+
+
+def _median_call_s(model: Emma, params, inputs, config: decoding.DecodingConfig) -> tuple[float, float, float]:
+    """(first call incl. compilation, median, fastest) seconds of `generate` over `--repeats` calls."""
+    start = time.perf_counter()
+    out = decoding.generate(model, params, inputs, config)
+    out.tokens.block_until_ready()
+    first = time.perf_counter() - start
+    if int((np.asarray(out.tokens) == config.pad_token_id).sum()):
+        raise RuntimeError("a row stopped early; the benchmark needs every row to generate all tokens")
+    times = []
+    for _ in range(FLAGS.repeats):
+        start = time.perf_counter()
+        decoding.generate(model, params, inputs, config).tokens.block_until_ready()
+        times.append(time.perf_counter() - start)
+    return first, statistics.median(times), min(times)
+
+
+def time_case(model: Emma, params, batch_size: int, beams: int) -> dict:
+    """Whole-call figures, and the decoding loop alone (the call minus a one-new-token call)."""
+    length = FLAGS.new_tokens + 1  # the start token counts towards max_length
+    inputs = benchmark_inputs(model, batch_size)
+    full = decoding.DecodingConfig(max_length=length, min_length=length, num_beams=beams)
+    first, median, best = _median_call_s(model, params, inputs, full)
+    _, encode_median, _ = _median_call_s(model, params, inputs, dataclasses.replace(full, max_length=2, min_length=2))
+    new = batch_size * FLAGS.new_tokens
+    return {
+        "batch_size": batch_size,
+        "num_beams": beams,
+        "new_tokens": FLAGS.new_tokens,
+        "first_call_s": round(first, 3),
+        "median_call_s": round(median, 4),
+        "tokens_per_s": round(new / median, 1),
+        "tokens_per_s_best": round(new / best, 1),
+        "encoder_and_first_token_s": round(encode_median, 4),
+        "loop_tokens_per_s": round(batch_size * (FLAGS.new_tokens - 1) / max(median - encode_median, 1e-9), 1),
+    }
+
+
+def main(argv):
+    del argv
+    results = []
+    for name in FLAGS.models:
+        model = Emma(get_preset(name))
+        params = jax.device_put(random_params(model))
+        for case in FLAGS.cases:
+            batch_size, beams = (int(v) for v in case.split("x"))
+            result = {"model": name, **time_case(model, params, batch_size, beams)}
+            result["load_average_1m"] = round(os.getloadavg()[0], 2)
+            print(json.dumps(result), flush=True)
+            results.append(result)
+    if FLAGS.output:
+        with open(FLAGS.output, "w") as f:
+            json.dump({"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    app.run(main)

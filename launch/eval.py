@@ -1,0 +1,118 @@
+"""Evaluate a checkpoint by generation: `python launch/eval.py --config=configs/tiny.py --checkpoint=DIR`.
+
+DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step unless
+--step. Writes `eval/<split>_step<N>.json` (per-task metrics), `eval/<split>_step<N>_samples.txt`
+(predictions beside their inputs) and TensorBoard scalars under --workdir (default: the run's
+workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
+the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
+(a tokenizer path for `load_tokenizer`); without it ids are shown as `#id`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (configs/*.py).", lock_config=True)
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "A run's workdir or its checkpoints/ directory.")
+_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest complete one).")
+_WORKDIR = flags.DEFINE_string("workdir", None, "Where results go (default: the run's workdir).")
+_SPLIT = flags.DEFINE_string("split", "validation", "Name of the evaluated split, used in file and metric names.")
+_NUM_BEAMS = flags.DEFINE_integer("num_beams", 1, "Beam size (1: greedy).")
+_MAX_LENGTH = flags.DEFINE_integer("max_length", None, "Decoder length including the start token.")
+_MIN_LENGTH = flags.DEFINE_integer("min_length", 0, "Minimum decoder length (HF semantics).")
+_LENGTH_PENALTY = flags.DEFINE_float("length_penalty", 1.0, "Beam score = sum log-prob / length ** penalty.")
+_TOKENIZER = flags.DEFINE_string("tokenizer", None, "Tokenizer path, to show text instead of ids.")
+_SAMPLES = flags.DEFINE_integer("samples_per_task", 5, "Predictions per task written to the samples file.")
+flags.mark_flags_as_required(["config", "checkpoint"])
+
+
+def checkpoint_paths(path: str) -> tuple[str, str]:
+    """(checkpoints directory, run workdir) of a `--checkpoint` argument."""
+    path = os.path.abspath(path)
+    if os.path.isdir(os.path.join(path, "checkpoints")):
+        return os.path.join(path, "checkpoints"), path
+    return path, os.path.dirname(path)
+
+
+def main(argv) -> None:
+    del argv
+    logging.getLogger().setLevel(logging.INFO)
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from emma_jax.data.tokenizer import load_tokenizer
+    from emma_jax.evaluation import decoding, evaluate
+    from emma_jax.model import Emma
+    from emma_jax.training import checkpoints
+    from emma_jax.training.run_config import model_config
+
+    config = _CONFIG.value
+    checkpoint_dir, run_dir = checkpoint_paths(_CHECKPOINT.value)
+    params, _ = checkpoints.load_params(checkpoint_dir, step=_STEP.value)
+    step = _STEP.value if _STEP.value is not None else _latest_step(checkpoints, checkpoint_dir)
+    model_cfg = model_config(config)
+    # Evaluation parameters come back unscanned with exactly vocab_size rows (load_params).
+    model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
+    decoding.check_params(params, model)
+
+    batches = evaluate.batches_from_examples(_validation_examples(config, model_cfg), _batch_shape(config))
+    max_length = _MAX_LENGTH.value or config.data.target_length + 1
+    decoding_config = decoding.DecodingConfig(
+        max_length=max_length, min_length=_MIN_LENGTH.value, num_beams=_NUM_BEAMS.value,
+        length_penalty=_LENGTH_PENALTY.value,
+    )
+    decode_text = evaluate.ids_to_text
+    if _TOKENIZER.value:
+        tokenizer = load_tokenizer(_TOKENIZER.value, variant=_vocabulary_variant(model_cfg.vocab_size))
+        decode_text = lambda ids: tokenizer.decode(list(ids), skip_special_tokens=False)
+    report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
+                               decode_text=decode_text, samples_per_task=_SAMPLES.value)
+    paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
+    logging.info("evaluated %d examples of %r at step %d with %s; wrote %s", report.num_examples, _SPLIT.value,
+                 step, dataclasses.asdict(decoding_config), paths)
+
+
+def _batch_shape(config):
+    from emma_jax.data.batch import BatchShape
+
+    d = config.data
+    return BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
+
+
+def _validation_examples(config, model_cfg):
+    """The run's validation pool, as the training loop draws it (synthetic source, seed + 1)."""
+    from emma_jax.data.batch import synthetic_examples
+
+    d = config.data
+    if d.source != "synthetic":
+        raise ValueError(f"data.source {d.source!r} is not supported by this launcher yet; use 'synthetic'")
+    return synthetic_examples(
+        d.num_validation_examples, _batch_shape(config), seed=d.seed + 1, vocab_size=model_cfg.vocab_size,
+        scene_features_dim=model_cfg.scene_features_dim, object_features_dim=model_cfg.object_features_dim,
+    )
+
+
+def _latest_step(checkpoints, checkpoint_dir: str) -> int:
+    checkpointer = checkpoints.Checkpointer(checkpoint_dir, asynchronous=False)
+    try:
+        return checkpointer.complete_steps()[-1]
+    finally:
+        checkpointer.close()
+
+
+def _vocabulary_variant(vocab_size: int) -> str:
+    from emma_jax import vocabulary
+
+    for name, variant in vocabulary.VARIANTS.items():
+        if variant.vocab_size == vocab_size:
+            return name
+    raise ValueError(f"no vocabulary variant has {vocab_size} tokens")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,364 @@
+"""Cached, jitted decoding against plain step-by-step decoding without a cache.
+
+The references here run the full model on a fixed-size decoder buffer at every step (causal
+attention makes the later slots irrelevant) and re-implement HF 4.18's greedy and beam search
+with Python lists, so they share no code with `emma_jax.evaluation.decoding`.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emma_jax import vocabulary
+from emma_jax.configs import EmmaConfig
+from emma_jax.convert import from_torch_state_dict
+from emma_jax.data.batch import BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
+from emma_jax.evaluation import decoding
+from emma_jax.model import Emma
+from emma_jax.model.emma import init_variables
+from flax.linen import meta
+
+EOS, PAD, START = vocabulary.EOS_ID, vocabulary.PAD_ID, vocabulary.EOS_ID
+CONFIG = EmmaConfig(
+    vocab_size=vocabulary.variant("cr").vocab_size,
+    d_model=16,
+    encoder_layers=1,
+    decoder_layers=2,
+    encoder_attention_heads=2,
+    decoder_attention_heads=2,
+    encoder_ffn_dim=32,
+    decoder_ffn_dim=32,
+    max_decoder_position_embeddings=32,
+    attention_window=(8,),
+    scene_features_dim=8,
+    object_features_dim=8,
+    init_std=0.5,  # peaked logits: no near-ties between candidate tokens
+)
+SHAPE = BatchShape(batch_size=3, num_frames=2, num_objects=6, text_length=7, target_length=10)
+
+
+def random_params(model, seed=1):
+    """N(0, init_std) parameters of the model's shapes, drawn with numpy (no init compilation)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(lambda: meta.unbox(init_variables(model, jax.random.key(0))["params"]))
+    return jax.tree.map(lambda s: (rng.standard_normal(s.shape) * model.config.init_std).astype(np.float32), shapes)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model = Emma(CONFIG)
+    params = random_params(model)
+    batch = synthetic_batch(SHAPE, seed=3, scene_features_dim=8, object_features_dim=8)
+    return model, params, batch
+
+
+def full_logits_fn(model, params, batch, length):
+    """ids (N, length) -> logits (N, length, V) of the uncached model; N = B * beams."""
+    fields = {k: batch[k] for k in decoding.ENCODER_FIELDS}
+    cross = batch.get("decoder_encoder_attention_mask")
+
+    @jax.jit
+    def run(ids):
+        beams = ids.shape[0] // fields["language_token_ids"].shape[0]
+        inputs = {k: jnp.repeat(v, beams, axis=0) for k, v in fields.items()}
+        extra = {} if cross is None else {"decoder_encoder_attention_mask": jnp.repeat(cross[:, :length], beams, axis=0)}
+        out = model.apply(
+            {"params": params}, **inputs, decoder_input_ids=ids, decoder_attention_mask=jnp.ones_like(ids), **extra
+        )
+        return out.logits
+
+    return lambda ids: np.array(run(jnp.asarray(ids)), np.float32)
+
+
+def log_softmax(x):
+    x = x - x.max(-1, keepdims=True)
+    return x - np.log(np.exp(x).sum(-1, keepdims=True))
+
+
+def banned(length, prefix_length, vocab, min_length=0, forbidden=(), allowed=None):
+    mask = np.zeros(vocab, bool)
+    mask[list(forbidden)] = True
+    if length < min_length:
+        mask[EOS] = True
+    if allowed is not None and length - prefix_length < len(allowed):
+        mask |= ~allowed[length - prefix_length]
+    return mask
+
+
+def reference_greedy(logits_fn, prefix, max_length, **constraints):
+    batch, p = prefix.shape
+    tokens = np.full((batch, max_length), PAD, np.int32)
+    tokens[:, :p] = prefix
+    finished = np.zeros(batch, bool)
+    for t in range(p, max_length):
+        logits = logits_fn(tokens)[:, t - 1]
+        logits[:, banned(t, p, logits.shape[-1], **constraints)] = -np.inf
+        token = np.where(finished, PAD, logits.argmax(-1))
+        tokens[:, t] = token
+        finished |= token == EOS
+        if finished.all():
+            break
+    return tokens
+
+
+def reference_beam(logits_fn, prefix, max_length, beams, length_penalty=1.0, **constraints):
+    """HF 4.18 BeamSearchScorer, literally: lists of hypotheses, candidates visited in rank order."""
+    batch, p = prefix.shape
+    ids = np.repeat(prefix, beams, axis=0)
+    beam_scores = np.zeros((batch, beams), np.float32)
+    beam_scores[:, 1:] = -1e9
+    beam_scores = beam_scores.reshape(-1)
+    hyps = [[] for _ in range(batch)]
+    done = [False] * batch
+
+    def add(b, tokens, total):
+        score = total / len(tokens) ** length_penalty
+        if len(hyps[b]) < beams or score > min(s for s, _ in hyps[b]):
+            hyps[b].append((score, tokens))
+            if len(hyps[b]) > beams:
+                hyps[b].remove(min(hyps[b], key=lambda h: h[0]))
+
+    cur = p
+    while True:
+        buffer = np.full((batch * beams, max_length), PAD, np.int32)
+        buffer[:, :cur] = ids
+        logp = log_softmax(logits_fn(buffer)[:, cur - 1])
+        vocab = logp.shape[-1]
+        logp[:, banned(cur, p, vocab, **constraints)] = -np.inf
+        scores = (logp + beam_scores[:, None]).reshape(batch, beams * vocab)
+        next_scores = np.zeros((batch, beams), np.float32)
+        next_tokens = np.full((batch, beams), PAD)
+        next_rows = np.zeros((batch, beams), int)
+        for b in range(batch):
+            order = np.argsort(-scores[b], kind="stable")[: 2 * beams]
+            if done[b]:
+                next_rows[b] = b * beams
+                continue
+            j = 0
+            for rank, flat in enumerate(order):
+                row, token, score = b * beams + flat // vocab, flat % vocab, scores[b, flat]
+                if token == EOS:
+                    if rank < beams:
+                        add(b, ids[row].copy(), score)
+                else:
+                    next_scores[b, j], next_tokens[b, j], next_rows[b, j] = score, token, row
+                    j += 1
+                if j == beams:
+                    break
+            best = scores[b, order[0]]
+            done[b] = len(hyps[b]) >= beams and min(s for s, _ in hyps[b]) >= best / cur**length_penalty
+        beam_scores = next_scores.reshape(-1)
+        ids = np.concatenate([ids[next_rows.reshape(-1)], next_tokens.reshape(-1, 1)], axis=1)
+        cur += 1
+        if all(done) or cur >= max_length:
+            break
+    out = np.full((batch, max_length), PAD, np.int32)
+    best_scores = np.zeros(batch, np.float32)
+    for b in range(batch):
+        if not done[b]:
+            for j in range(beams):
+                add(b, ids[b * beams + j], beam_scores[b * beams + j])
+        score, tokens = max(hyps[b], key=lambda h: h[0])
+        out[b, : len(tokens)] = tokens
+        if len(tokens) < max_length:
+            out[b, len(tokens)] = EOS
+        best_scores[b] = score
+    return out, best_scores
+
+
+def start_prefix(batch_size):
+    return np.full((batch_size, 1), START, np.int32)
+
+
+LENGTH = 10  # one decoder length for most tests, so compilations are shared
+
+
+@pytest.fixture(scope="module")
+def logits_fn(tiny):
+    model, params, batch = tiny
+    return full_logits_fn(model, params, batch, LENGTH)
+
+
+def test_greedy_equals_uncached_step_by_step(tiny, logits_fn):
+    model, params, batch = tiny
+    out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH))
+    np.testing.assert_array_equal(np.asarray(out.tokens), reference_greedy(logits_fn, start_prefix(3), LENGTH))
+    assert (np.asarray(out.tokens)[:, 2:] != PAD).any()
+
+
+def test_beam_search_equals_hf_reference(tiny, logits_fn):
+    model, params, batch = tiny
+    out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH, num_beams=3))
+    tokens, scores = reference_beam(logits_fn, start_prefix(3), LENGTH, 3)
+    np.testing.assert_array_equal(np.asarray(out.tokens), tokens)
+    np.testing.assert_allclose(np.asarray(out.scores), scores, rtol=1e-4)
+
+
+def test_one_compilation_per_shape(tiny):
+    model, params, batch = tiny
+    cfg = decoding.DecodingConfig(max_length=LENGTH, num_beams=3)
+    decoding.generate(model, params, batch, cfg)
+    before = decoding._generate._cache_size()
+    other = synthetic_batch(SHAPE, seed=11, scene_features_dim=8, object_features_dim=8)
+    decoding.generate(model, params, other, cfg, forbidden_token_ids=[7, 8])
+    assert decoding._generate._cache_size() == before
+
+
+def test_beam_one_equals_greedy(tiny):
+    model, params, batch = tiny
+    cfg = decoding.DecodingConfig(max_length=LENGTH)
+    greedy = decoding.generate(model, params, batch, cfg)
+    beam = decoding.generate(model, params, batch, cfg, search="beam")
+    np.testing.assert_array_equal(np.asarray(beam.tokens), np.asarray(greedy.tokens))
+
+
+def test_decoder_prefix_is_continued(tiny, logits_fn):
+    model, params, batch = tiny
+    prefix = np.array([[START, 0, 400, 401, 402]] * 3, np.int32)
+    prefix[1, 2:] = [500, 501, 502]
+    out = np.asarray(decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH), decoder_prefix=prefix).tokens)
+    np.testing.assert_array_equal(out[:, :5], prefix)
+    np.testing.assert_array_equal(out, reference_greedy(logits_fn, prefix, LENGTH))
+
+
+def test_contextual_routing_first_tokens_are_forced(tiny, logits_fn):
+    model, params, batch = tiny
+    steps = decoding.contextual_routing_first_tokens("cr")
+    allowed = decoding.allowed_token_mask(CONFIG.vocab_size, steps)
+    cfg = decoding.DecodingConfig(max_length=LENGTH, num_beams=2)
+    out = np.asarray(decoding.generate(model, params, batch, cfg, allowed_tokens=allowed).tokens)
+    for k, ids in enumerate(steps):
+        assert np.isin(out[:, 1 + k], ids).all(), (k, out[:, 1 + k])
+    expected, _ = reference_beam(logits_fn, start_prefix(3), LENGTH, 2, allowed=allowed)
+    np.testing.assert_array_equal(out, expected)
+
+
+def temporal_batch():
+    """A batch with 3-D (temporal) masks: frame 1 is history (-1), frame 2 future; targets see frame 2 late."""
+    examples = []
+    for ex in synthetic_examples(2, SHAPE, seed=5, scene_features_dim=8, object_features_dim=8):
+        f, t = len(ex.scene_features), len(ex.target_token_ids)
+        scene_ids = np.where(np.arange(f) == 0, -1, 1)
+        object_ids = np.where(ex.object_frame_tokens == vocabulary.frame_token_id(1), -1, 1)
+        target_ids = np.where(np.arange(t) < 3, -1, 1)
+        examples.append(
+            EncodedExample(**{**ex.__dict__, "scene_temporal_ids": scene_ids, "object_temporal_ids": object_ids,
+                              "target_temporal_ids": target_ids})
+        )
+    return collate(examples, BatchShape(2, SHAPE.num_frames, SHAPE.num_objects, SHAPE.text_length, LENGTH))
+
+
+def test_beam_search_with_3d_masks_reads_the_current_row(tiny):
+    model, params, _ = tiny
+    batch = temporal_batch()
+    cross = batch["decoder_encoder_attention_mask"]
+    assert (cross[:, 0] != cross[:, 5]).any()  # rows differ, so reading row 0 everywhere would show
+    cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH, num_beams=3)
+    out = np.asarray(decoding.generate(model, params, batch, cfg).tokens)
+    expected, _ = reference_beam(full_logits_fn(model, params, batch, LENGTH), start_prefix(2), LENGTH, 3, min_length=LENGTH)
+    np.testing.assert_array_equal(out, expected)
+
+
+@pytest.mark.slow
+def test_beam_length_penalty_min_length_forbidden_and_prefix(tiny, logits_fn):
+    model, params, batch = tiny
+    free = np.asarray(decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH)).tokens)
+    forbidden = sorted(set(free[:, 1:].ravel().tolist()) - {EOS, PAD})[:3]
+    prefix = np.array([[START, 0, 400]] * 3, np.int32)
+    cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH - 2, num_beams=3, length_penalty=2.0)
+    out = decoding.generate(model, params, batch, cfg, forbidden_token_ids=forbidden, decoder_prefix=prefix)
+    tokens = np.asarray(out.tokens)
+    assert not np.isin(tokens, forbidden).any()
+    assert not (tokens[:, 1 : LENGTH - 2] == EOS).any()
+    expected, scores = reference_beam(
+        logits_fn, prefix, LENGTH, 3, length_penalty=2.0, min_length=LENGTH - 2, forbidden=forbidden
+    )
+    np.testing.assert_array_equal(tokens, expected)
+    np.testing.assert_allclose(np.asarray(out.scores), scores, rtol=1e-4)
+
+
+def test_beam_search_on_scanned_layers_equals_hf_reference(tiny):
+    _, _, batch = tiny
+    model = Emma(CONFIG, scan_layers=True)  # caches stacked on a leading layer axis
+    params = random_params(model, seed=2)
+    out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH, num_beams=3))
+    expected, _ = reference_beam(full_logits_fn(model, params, batch, LENGTH), start_prefix(3), LENGTH, 3)
+    np.testing.assert_array_equal(np.asarray(out.tokens), expected)
+
+
+def test_chunked_top_k_equals_lax_top_k():
+    rng = np.random.default_rng(0)
+    for trial in range(12):
+        x = rng.standard_normal((3, int(rng.integers(50, 3000)))).astype(np.float32)
+        if trial % 2:
+            x = np.round(x, 1)  # many ties: the lower index must come first
+        k = int(rng.integers(1, 11))
+        values, indices = decoding._top_k(jnp.asarray(x), k, chunk=64)
+        expected_values, expected_indices = jax.lax.top_k(jnp.asarray(x), k)
+        np.testing.assert_array_equal(np.asarray(values), np.asarray(expected_values))
+        np.testing.assert_array_equal(np.asarray(indices), np.asarray(expected_indices))
+
+
+def test_prefix_longer_than_max_length_is_refused(tiny):
+    model, params, batch = tiny
+    prefix = np.full((3, 6), START, np.int32)
+    with pytest.raises(ValueError, match="decoder prefix of 6 tokens leaves no room under max_length 6"):
+        decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=6), decoder_prefix=prefix)
+    with pytest.raises(ValueError, match="exceeds the model's 32 decoder positions"):
+        decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=40))
+
+
+@pytest.mark.parametrize(
+    "other, parameter",
+    [
+        (CONFIG.replace(vocab_size=10252), "parameter final_logits_bias has shape (10252,), the config expects (10258,)"),
+        (CONFIG.replace(d_model=24), "parameter word_embeddings/embedding has shape (10258, 24), the config expects (10258, 16)"),
+    ],
+)
+def test_params_of_another_config_are_refused(other, parameter):
+    params = jax.eval_shape(lambda: meta.unbox(init_variables(Emma(other), jax.random.key(0))["params"]))
+    with pytest.raises(ValueError, match=r"checkpoint does not match the model config") as error:
+        decoding.check_params(params, Emma(CONFIG))
+    assert parameter in str(error.value)
+
+
+def load_golden(golden_dir, case="emma_small_public"):
+    sidecar = json.loads((golden_dir / f"{case}.json").read_text())
+    config = EmmaConfig.from_dict(sidecar["config"], strict=False)
+    with np.load(golden_dir / f"{case}.npz") as z:
+        aliases = json.loads(str(z["__tied_aliases__"]))
+        state = {e["key"]: None for e in sidecar["weights"]["state_dict_keys"]}
+        stored = {e["key"]: e["stored_as"] for e in sidecar["weights"]["state_dict_keys"]}
+        arrays = {name: z[name] for name in set(stored.values())}
+        inputs = {k: z[k] for k in decoding.ENCODER_FIELDS}
+    for key, name in stored.items():
+        state[key] = arrays[aliases.get(name, name)]
+    state = {k: v.astype(np.float32) if v.dtype == np.float16 else v for k, v in state.items()}
+    return config, from_torch_state_dict(state, config)["params"], inputs
+
+
+@pytest.mark.parametrize(
+    "case, num_beams",
+    [
+        ("emma_small_public", 1),
+        pytest.param("emma_small_public", 2, marks=pytest.mark.slow),
+        pytest.param("emma_small_multiframe_public", 3, marks=pytest.mark.slow),
+    ],
+)
+def test_golden_weights_cached_equals_uncached(golden_dir, case, num_beams):
+    config, params, batch = load_golden(golden_dir, case)
+    model = Emma(config)
+    decoding.check_params(params, model)
+    max_length = 8
+    cfg = decoding.DecodingConfig(max_length=max_length, min_length=max_length, num_beams=num_beams)
+    out = np.asarray(decoding.generate(model, params, batch, cfg).tokens)
+    logits_fn = full_logits_fn(model, params, batch, max_length)
+    prefix = start_prefix(out.shape[0])
+    if num_beams == 1:
+        expected = reference_greedy(logits_fn, prefix, max_length, min_length=max_length)
+    else:
+        expected, _ = reference_beam(logits_fn, prefix, max_length, num_beams, min_length=max_length)
+    np.testing.assert_array_equal(out, expected)
