@@ -1,0 +1,1 @@
+"""Training: the loss, optimizer, pure train step, devices, checkpoints and the loop."""

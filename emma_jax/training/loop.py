@@ -1,0 +1,432 @@
+"""The training loop: build everything from a run config, then step, log, validate, checkpoint.
+
+The jitted step is pure; what happens when (logging, validation, checkpoints, the NaN check) is
+decided here, outside it. Only process 0 writes logs and metrics; every process saves its
+shards of the checkpoint (orbax coordinates them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+import time
+from typing import Any, Callable, Iterator
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from emma_jax.configs import EmmaConfig
+from emma_jax.data.batch import TASK_NAMES, BatchShape, collate, synthetic_examples
+from emma_jax.model import Emma, init_variables
+from emma_jax.training import checkpoints, parallel
+from emma_jax.training.losses import LossTerms
+from emma_jax.training.optimizer import Optimizer, make_optimizer
+from emma_jax.training.run_config import model_config, optimizer_config, validate
+from emma_jax.training.state import TrainState, create_train_state
+from emma_jax.training.step import eval_step, train_step
+
+logger = logging.getLogger(__name__)
+Batch = dict[str, np.ndarray]
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or infinite; the run stopped without saving that state."""
+
+
+# --- data ------------------------------------------------------------------------------------
+
+
+class SyntheticBatches:
+    """Global batch k = examples [kB, (k+1)B) of a fixed generated pool (cycled); this process's rows.
+
+    The position is {"next_batch": k}, stored in checkpoints, so a resumed run reads on exactly.
+    """
+
+    def __init__(self, examples, shape: BatchShape, rows: slice, next_batch: int = 0):
+        self._examples, self._shape, self._rows, self.next_batch = examples, shape, rows, next_batch
+
+    def batch(self, k: int) -> Batch:
+        size = self._shape.batch_size
+        picked = [self._examples[(k * size + i) % len(self._examples)] for i in range(size)[self._rows]]
+        return collate(picked, dataclasses.replace(self._shape, batch_size=len(picked)))
+
+    def __iter__(self) -> Iterator[Batch]:
+        return self
+
+    def __next__(self) -> Batch:
+        batch = self.batch(self.next_batch)
+        self.next_batch += 1
+        return batch
+
+    def state(self) -> dict[str, int]:
+        return {"next_batch": self.next_batch}
+
+    def restore(self, position: dict[str, int]) -> None:
+        self.next_batch = int(position["next_batch"])
+
+
+def make_datasets(config: ml_collections.ConfigDict, model_cfg: EmmaConfig) -> tuple[SyntheticBatches, list[Batch]]:
+    """The training stream and the validation batches of a run (synthetic source)."""
+    d = config.data
+    if d.source != "synthetic":
+        raise ValueError(f"data.source {d.source!r} is not supported by this launcher yet; use 'synthetic'")
+    shape = BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
+    kw = dict(
+        vocab_size=model_cfg.vocab_size,
+        scene_features_dim=model_cfg.scene_features_dim,
+        object_features_dim=model_cfg.object_features_dim,
+    )
+    rows = parallel.process_rows(shape.batch_size)
+    train = SyntheticBatches(synthetic_examples(d.num_examples, shape, seed=d.seed, **kw), shape, rows)
+    val_pool = synthetic_examples(d.num_validation_examples, shape, seed=d.seed + 1, **kw)
+    val = SyntheticBatches(val_pool, shape, rows)
+    num_val = -(-d.num_validation_examples // shape.batch_size)
+    return train, [val.batch(k) for k in range(num_val)]
+
+
+# --- model, state and compiled steps ---------------------------------------------------------
+
+
+def build_model(config: ml_collections.ConfigDict) -> tuple[Emma, EmmaConfig]:
+    cfg = model_config(config)
+    m = config.model
+    model = Emma(
+        cfg,
+        dtype=jnp.dtype(m.dtype),
+        param_dtype=jnp.dtype(m.param_dtype),
+        scan_layers=m.scan_layers,
+        remat=m.remat,
+        vocab_pad_multiple=m.vocab_pad_multiple,
+    )
+    return model, cfg
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything a run needs, built once from the config."""
+
+    model: Emma
+    model_config: EmmaConfig
+    optimizer: Optimizer
+    mesh: jax.sharding.Mesh
+    state_shardings: Any  # TrainState of NamedShardings (jit mode)
+    abstract_state: TrainState  # ShapeDtypeStructs with shardings: the restore target
+    step_fn: Callable[[TrainState, Batch], tuple[TrainState, dict]]
+    eval_fn: Callable[[Any, Batch], LossTerms]
+    to_device: Callable[[Batch], Any]  # this process's rows -> the step's batch argument
+    pmap: bool
+
+
+def _boxed_state(model: Emma, tx, rng) -> TrainState:
+    """A train state whose params and optimizer moments keep their logical-axis boxes (for eval_shape)."""
+    boxed = init_variables(model, rng)["params"]
+    return TrainState(step=jnp.zeros((), jnp.int32), params=boxed, opt_state=tx.init(boxed), rng=rng)
+
+
+def init_state_fn(model: Emma, tx) -> Callable[[jax.Array], TrainState]:
+    """seed key -> fresh TrainState: params from fold_in(key, 0), the run's RNG fold_in(key, 1)."""
+
+    def init(key):
+        params = init_variables(model, jax.random.fold_in(key, 0))["params"]
+        return create_train_state(params, tx, jax.random.fold_in(key, 1))
+
+    return init
+
+
+def build(config: ml_collections.ConfigDict, devices: list[jax.Device] | None = None) -> Setup:
+    """Validate the config and build the model, optimizer, mesh, shardings and compiled steps.
+
+    `devices` (default: all) is the mesh's devices in jit mode; pmap always uses every device.
+    """
+    validate(config)
+    model, cfg = build_model(config)
+    optimizer = make_optimizer(optimizer_config(config, cfg.vocab_size))
+    p, t = config.parallel, config.train
+    use_pmap = p.mode == "pmap"
+    mesh = parallel.create_mesh(p.data, p.model, devices)
+    data_size = jax.device_count() if use_pmap else mesh.shape[parallel.DATA_AXIS]
+    parallel.check_batch_size(t.batch_size, data_size, t.grad_accum_steps)
+    if t.batch_size % jax.process_count():
+        raise ValueError(f"batch_size {t.batch_size} is not divisible by the {jax.process_count()} processes")
+    rules = parallel.logical_axis_rules(p.rules)
+    key = jax.random.PRNGKey(t.seed)
+    boxed = jax.eval_shape(lambda k: _boxed_state(model, optimizer.tx, k), key)
+    shardings = parallel.tree_shardings(boxed, mesh, rules)
+    abstract = jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), nn.meta.unbox(boxed), shardings
+    )
+    static = dict(model=model, optimizer=optimizer, label_smoothing=t.label_smoothing, grad_accum_steps=t.grad_accum_steps)
+    eval_static = dict(model=model, label_smoothing=t.label_smoothing)
+    if use_pmap:
+        step_fn = parallel.pmap_step(train_step, **static)
+        eval_fn = jax.pmap(functools.partial(eval_step, axis_name=parallel.PMAP_AXIS, **eval_static), axis_name=parallel.PMAP_AXIS)
+        to_device = parallel.shard_for_pmap
+    else:
+        batch_sharding = parallel.batch_sharding(mesh)
+        step_fn = jax.jit(
+            functools.partial(train_step, **static),
+            in_shardings=(shardings, batch_sharding),
+            out_shardings=(shardings, parallel.replicated(mesh)),
+            donate_argnums=(0,),
+        )
+        eval_fn = jax.jit(
+            functools.partial(eval_step, **eval_static),
+            in_shardings=(shardings.params, batch_sharding),
+            out_shardings=parallel.replicated(mesh),
+        )
+        to_device = functools.partial(parallel.global_batch, mesh=mesh)
+    return Setup(model, cfg, optimizer, mesh, shardings, abstract, step_fn, eval_fn, to_device, use_pmap)
+
+
+def initial_state(setup: Setup, seed: int) -> TrainState:
+    """A fresh state laid out as the step expects it (sharded on the mesh, or replicated for pmap)."""
+    init = init_state_fn(setup.model, setup.optimizer.tx)
+    key = jax.random.PRNGKey(seed)
+    if setup.pmap:
+        return parallel.replicate_state(jax.device_get(jax.jit(init)(key)))
+    return jax.jit(init, out_shardings=setup.state_shardings)(key)
+
+
+def host_state(setup: Setup, state: TrainState) -> TrainState:
+    """The state as checkpoints hold it: one copy (the first device's under pmap)."""
+    return parallel.unreplicate(state) if setup.pmap else state
+
+
+def device_state(setup: Setup, state: TrainState) -> TrainState:
+    return parallel.replicate_state(jax.device_get(state)) if setup.pmap else state
+
+
+def restore_target(setup: Setup) -> TrainState:
+    """Where a restore lands: the mesh shardings, or one host-side copy to replicate under pmap."""
+    if not setup.pmap:
+        return setup.abstract_state
+    device = jax.local_devices()[0]
+    single = jax.sharding.SingleDeviceSharding(device)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=single), setup.abstract_state)
+
+
+def load_init_params(path: str) -> dict:
+    """Unscanned params with exactly vocab_size rows from our checkpoint directory (a workdir or
+    its `checkpoints/`) or, through the converter, from an original-format checkpoint."""
+    for directory in (os.path.join(path, "checkpoints"), path):
+        if os.path.isdir(directory) and checkpoints.Checkpointer(directory, asynchronous=False).complete_steps():
+            return checkpoints.load_params(directory)[0]
+    from emma_jax.convert.original import import_original
+
+    variables, _, _ = import_original(path)
+    return variables["params"]
+
+
+def with_init_params(setup: Setup, state: TrainState, init_checkpoint: str) -> TrainState:
+    """`state` with parameters from another run (fine-tuning): vocabulary rows copied, new rows kept."""
+    loaded = load_init_params(init_checkpoint)
+    host = jax.device_get(host_state(setup, state))
+    params = resize_into(host.params, loaded, setup.model.scan_layers)
+    fresh = create_train_state(params, setup.optimizer.tx, host.rng)
+    if setup.pmap:
+        return parallel.replicate_state(fresh)
+    return jax.device_put(fresh, setup.state_shardings)
+
+
+def resize_into(target: dict, loaded: dict, scan_layers: bool) -> dict:
+    """`loaded` params (unscanned, V_old rows) in the layout of `target`; rows beyond V_old keep
+    `target`'s values (a vocabulary resize: new token rows initialised fresh, bias padded with 0)."""
+    if scan_layers:
+        loaded = stack_layers(loaded)
+    flat_target = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(target)}
+    flat_loaded = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(loaded)}
+    if set(flat_target) != set(flat_loaded):
+        raise ValueError(
+            f"init checkpoint does not match the model: missing {sorted(set(flat_target) - set(flat_loaded))[:5]}, "
+            f"unexpected {sorted(set(flat_loaded) - set(flat_target))[:5]}"
+        )
+
+    def merge(path, t):
+        src = np.asarray(flat_loaded[jax.tree_util.keystr(path)], t.dtype)
+        if src.shape == t.shape:
+            return src
+        if src.shape[1:] != t.shape[1:] or src.shape[0] > t.shape[0]:
+            raise ValueError(f"init checkpoint {jax.tree_util.keystr(path)}: shape {src.shape} does not fit {t.shape}")
+        out = np.asarray(t).copy()
+        out[: src.shape[0]] = src
+        if jax.tree_util.keystr(path).endswith("['final_logits_bias']"):
+            out[src.shape[0]:] = 0
+        return out
+
+    return jax.tree_util.tree_map_with_path(merge, target)
+
+
+def stack_layers(params: dict) -> dict:
+    """Inverse of `checkpoints.unstack_layers`: `layers_{i}` subtrees as one stacked `layers`."""
+    out = dict(params)
+    for stack in ("encoder", "decoder"):
+        group = dict(out[stack])
+        names = sorted((k for k in group if k.startswith("layers_")), key=lambda k: int(k.split("_")[1]))
+        if names:
+            group["layers"] = jax.tree.map(lambda *xs: np.stack(xs), *[group.pop(k) for k in names])
+        out[stack] = group
+    return out
+
+
+# --- metrics ---------------------------------------------------------------------------------
+
+
+class MetricWriter:
+    """Logs, TensorBoard events and `metrics.jsonl` in the workdir; a no-op except on process 0."""
+
+    def __init__(self, workdir: str):
+        self.enabled = jax.process_index() == 0
+        self._tb = None
+        self._jsonl = None
+        if self.enabled:
+            from tensorboardX import SummaryWriter
+
+            os.makedirs(workdir, exist_ok=True)
+            self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+            self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+
+    def write(self, step: int, scalars: dict[str, float], *, log: bool = True) -> None:
+        if not self.enabled:
+            return
+        for name, value in scalars.items():
+            self._tb.add_scalar(name, value, step)
+        self._jsonl.write(json.dumps({"step": step, **scalars}) + "\n")
+        self._jsonl.flush()
+        if log:
+            logger.info("step %d: %s", step, ", ".join(f"{k}={v:.4g}" for k, v in scalars.items()))
+
+    def close(self) -> None:
+        if self.enabled:
+            self._tb.close()
+            self._jsonl.close()
+
+
+def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[str, float]:
+    """{prefix/task: mean loss} for the tasks present."""
+    return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
+
+
+def _first_nonfinite(steps: list[int], losses: np.ndarray) -> int | None:
+    bad = np.flatnonzero(~np.isfinite(losses))
+    return steps[bad[0]] if len(bad) else None
+
+
+# --- the loop --------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrainResult:
+    state: TrainState  # as checkpoints hold it (one copy)
+    losses: dict[int, float]  # step (1-based count of updates done) -> training loss
+
+
+def evaluate(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float]:
+    """Validation loss (and per task) over `batches`, without dropout."""
+    total = None
+    for batch in batches:
+        terms = jax.device_get(setup.eval_fn(params, setup.to_device(batch)))
+        if setup.pmap:
+            terms = parallel.unreplicate(terms)
+        total = terms if total is None else jax.tree.map(np.add, total, terms)
+    out = {"val/loss": float(total.loss_sum / max(total.normaliser, 1.0))}
+    out.update(task_losses("val/loss", total.task_loss_sum, total.task_count))
+    return out
+
+
+def train(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    *,
+    init_checkpoint: str | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> TrainResult:
+    """Train (or resume from the workdir's checkpoints) to `train.num_steps`."""
+    setup = build(config)
+    t = config.train
+    train_data, val_batches = make_datasets(config, setup.model_config)
+    checkpointer = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=t.keep_checkpoints)
+    writer = MetricWriter(workdir)
+    saved_config = {"model": setup.model_config.to_dict(), "run": json.loads(config.to_json())}
+
+    restored = checkpointer.restore(restore_target(setup))
+    if restored is not None:
+        state = device_state(setup, restored.state)
+        train_data.restore(restored.data_position)
+        logger.info("resumed from step %d of %s", restored.step, checkpointer.directory)
+    else:
+        state = initial_state(setup, t.seed)
+        if init_checkpoint:
+            state = with_init_params(setup, state, init_checkpoint)
+            logger.info("initialised parameters from %s", init_checkpoint)
+    step = int(jax.device_get(host_state(setup, state).step))
+    last_saved = restored.step if restored is not None else None
+
+    losses: dict[int, float] = {}
+    pending: list[tuple[int, dict]] = []
+    timer = (time.perf_counter(), step)
+
+    def flush() -> None:
+        """Fetch the pending steps' metrics, stop on a non-finite loss, log the last one."""
+        nonlocal pending, timer
+        if not pending:
+            return
+        fetched = jax.device_get([m for _, m in pending])
+        if setup.pmap:
+            fetched = [parallel.unreplicate(m) for m in fetched]
+        steps = [s for s, _ in pending]
+        bad = _first_nonfinite(steps, np.array([m["loss"] for m in fetched]))
+        if bad is not None:
+            checkpointer.wait()
+            raise NonFiniteLossError(
+                f"loss is not finite at step {bad}; stopping. Last good checkpoint: "
+                f"{'none' if last_saved is None else f'step {last_saved}'} in {checkpointer.directory}"
+            )
+        for s, m in zip(steps, fetched):
+            losses[s] = float(m["loss"])
+            writer.write(s, {"train/loss": losses[s]}, log=False)
+        elapsed = time.perf_counter() - timer[0]
+        steps_per_s = (step - timer[1]) / max(elapsed, 1e-9)
+        last = fetched[-1]
+        scalars = {
+            "train/loss": float(last["loss"]),
+            "train/learning_rate": float(last["learning_rate"]),
+            "train/grad_norm": float(last["grad_norm"]),
+            "train/update_norm": float(last["update_norm"]),
+            "train/param_norm": float(last["param_norm"]),
+            "train/steps_per_s": steps_per_s,
+            "train/examples_per_s": steps_per_s * t.batch_size,
+            "train/tokens": float(last["tokens"]),
+            "train/eta_s": (t.num_steps - step) / max(steps_per_s, 1e-9),
+        }
+        task_sum = sum(np.asarray(m["task_loss_sum"]) for m in fetched)
+        task_count = sum(np.asarray(m["task_count"]) for m in fetched)
+        scalars.update(task_losses("train/loss", task_sum, task_count))
+        writer.write(step, scalars)
+        pending, timer = [], (time.perf_counter(), step)
+
+    try:
+        while step < t.num_steps:
+            state, metrics = setup.step_fn(state, setup.to_device(next(train_data)))
+            step += 1
+            pending.append((step, metrics))
+            checkpoint_now = step % t.checkpoint_every == 0 or step == t.num_steps
+            if step % t.log_every == 0 or checkpoint_now:
+                flush()
+            if t.eval_every and (step % t.eval_every == 0 or step == t.num_steps):
+                writer.write(step, evaluate(setup, state.params, val_batches))
+            if checkpoint_now:
+                checkpointer.save(host_state(setup, state), train_data.state(), saved_config)
+                last_saved = step
+            if on_step is not None:
+                on_step(step)
+        flush()
+    finally:
+        checkpointer.close()
+        writer.close()
+    return TrainResult(host_state(setup, state), losses)

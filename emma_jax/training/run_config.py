@@ -1,0 +1,139 @@
+"""The run configuration: one locked ml_collections tree that every configs/*.py file starts from.
+
+`default_config()` lists every key a run accepts, so a config file or a `--config.a.b=x` override
+naming an unknown key fails at once; `validate` checks a finished config (unknown keys in any
+sub-tree, values that cannot work together) before anything is built.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ml_collections
+
+from emma_jax.configs import EmmaConfig, get_preset
+from emma_jax.training.optimizer import DECAY_MASKS, OptimizerConfig
+from emma_jax.training.parallel import RULE_PRESETS
+
+PARALLEL_MODES = ("jit", "pmap")
+DTYPES = ("float32", "bfloat16")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Every key of a run with its default (the tiny synthetic run); locked against new keys."""
+    c = ml_collections.ConfigDict()
+    c.model = dict(
+        preset="emma-tiny",  # emma-tiny/-small/-base, optionally -action/-cr/-combined
+        overrides={},  # EmmaConfig fields to change, e.g. {"dropout": 0.0}
+        dtype="float32",  # compute dtype
+        param_dtype="float32",
+        scan_layers=False,
+        remat=False,
+        vocab_pad_multiple=1,  # round the vocabulary up so a sharded vocab axis divides
+    )
+    c.data = dict(
+        source="synthetic",  # a deterministic generated dataset; nothing to download
+        num_examples=64,  # synthetic training pool, cycled in order
+        num_validation_examples=16,
+        num_frames=2,
+        num_objects=8,
+        text_length=12,
+        target_length=8,
+        seed=0,
+    )
+    c.train = dict(
+        batch_size=8,  # global batch
+        num_steps=100,
+        seed=0,
+        label_smoothing=0.0,
+        grad_accum_steps=1,
+        log_every=10,
+        eval_every=50,  # validation loss every N steps (0: never)
+        checkpoint_every=50,
+        keep_checkpoints=3,
+    )
+    c.optimizer = dict(
+        peak_learning_rate=1e-4,
+        schedule_steps=0,  # length of the warm-up + decay schedule; 0: train.num_steps
+        warmup_steps=0.05,  # < 1: a fraction of the schedule
+        b1=0.9,
+        b2=0.999,
+        eps=1e-8,
+        weight_decay=0.01,
+        decay_mask="original",  # or "conventional"
+        clip_norm=1.0,
+        freeze_pad_row=True,  # pretraining: pad row has padding_idx; False after a vocabulary resize
+    )
+    c.parallel = dict(
+        mode="jit",  # jit over a (data, model) mesh, or pmap data parallelism
+        data=-1,  # data-parallel size; -1: all devices the model axis leaves
+        model=1,
+        rules="data_parallel",  # a preset of emma_jax.training.parallel.RULE_PRESETS
+    )
+    c.lock()
+    c.model.overrides.unlock()  # any EmmaConfig field; checked by EmmaConfig.from_dict
+    return c
+
+
+def _unknown_keys(config: Any, reference: Any, prefix: str = "") -> list[str]:
+    unknown = []
+    for key in config.keys():
+        name = f"{prefix}{key}"
+        if key not in reference:
+            unknown.append(name)
+        elif isinstance(reference[key], ml_collections.ConfigDict) and key != "overrides":
+            unknown += _unknown_keys(config[key], reference[key], name + ".")
+    return unknown
+
+
+def model_config(config: ml_collections.ConfigDict) -> EmmaConfig:
+    """The EmmaConfig of a run: the preset with `model.overrides` applied (unknown fields refused)."""
+    base = get_preset(config.model.preset)
+    return EmmaConfig.from_dict({**base.to_dict(), **dict(config.model.overrides)}, strict=True)
+
+
+def optimizer_config(config: ml_collections.ConfigDict, vocab_size: int) -> OptimizerConfig:
+    o = config.optimizer
+    return OptimizerConfig(
+        peak_learning_rate=o.peak_learning_rate,
+        total_steps=o.schedule_steps or config.train.num_steps,
+        warmup_steps=o.warmup_steps,
+        b1=o.b1,
+        b2=o.b2,
+        eps=o.eps,
+        weight_decay=o.weight_decay,
+        decay_mask=o.decay_mask,
+        clip_norm=o.clip_norm,
+        freeze_pad_row=o.freeze_pad_row,
+        vocab_size=vocab_size,
+    )
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Raise ValueError naming every problem: unknown keys, bad choices, impossible sizes."""
+    problems = [f"unknown config key {k!r}" for k in _unknown_keys(config, default_config())]
+    if problems:
+        raise ValueError("; ".join(problems))
+    choices = {
+        "optimizer.decay_mask": (config.optimizer.decay_mask, DECAY_MASKS),
+        "parallel.mode": (config.parallel.mode, PARALLEL_MODES),
+        "model.dtype": (config.model.dtype, DTYPES),
+        "model.param_dtype": (config.model.param_dtype, DTYPES),
+    }
+    for name, (value, allowed) in choices.items():
+        if value not in allowed:
+            problems.append(f"{name} must be one of {allowed}, got {value!r}")
+    if isinstance(config.parallel.rules, str) and config.parallel.rules not in RULE_PRESETS:
+        problems.append(f"parallel.rules must be one of {sorted(RULE_PRESETS)} or a list of pairs, got {config.parallel.rules!r}")
+    for name in ("batch_size", "num_steps", "grad_accum_steps", "log_every", "checkpoint_every", "keep_checkpoints"):
+        if config.train[name] <= 0:
+            problems.append(f"train.{name} must be positive, got {config.train[name]}")
+    if config.parallel.mode == "pmap" and config.parallel.model != 1:
+        problems.append("parallel.mode='pmap' is data parallel only: parallel.model must be 1")
+    try:
+        model_config(config)
+        optimizer_config(config, vocab_size=1)
+    except ValueError as error:
+        problems.append(str(error))
+    if problems:
+        raise ValueError("invalid run config: " + "; ".join(problems))

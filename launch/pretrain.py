@@ -1,0 +1,52 @@
+"""Pretrain or fine-tune EMMA: `python launch/pretrain.py --config=configs/tiny.py --workdir=DIR`.
+
+Overrides: `--config.train.batch_size=64`. Fine-tuning: `--init_checkpoint=PATH` (a workdir of this
+launcher, or an original checkpoint read by the converter), usually with a downstream vocabulary
+(`--config.model.preset=emma-base-action`) and `--config.optimizer.freeze_pad_row=False`. Multi-host: `--coordinator_address=HOST:PORT --num_processes=N
+--process_id=I` (jax.distributed.initialize); on TPU pods and SLURM, `--distributed` alone.
+A run in an existing workdir resumes from its last complete checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from absl import app, flags
+from absl import logging as absl_logging
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (configs/*.py).", lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and TensorBoard events.")
+_INIT = flags.DEFINE_string(
+    "init_checkpoint", None,
+    "Parameters to start from: a workdir of ours (latest step), or an original checkpoint (.ckpt, .bin, "
+    ".safetensors, HF folder with its config.json). Vocabulary rows are copied; added rows start fresh.",
+)
+_DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() (auto-detected cluster).")
+_COORDINATOR = flags.DEFINE_string("coordinator_address", None, "host:port of process 0, for multi-host runs.")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes of a multi-host run.")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index in a multi-host run.")
+_CPU_COLLECTIVES = flags.DEFINE_string("cpu_collectives", None, "CPU collectives across processes (e.g. gloo).")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv) -> None:
+    del argv
+    import jax
+
+    if _CPU_COLLECTIVES.value:
+        jax.config.update("jax_cpu_collectives_implementation", _CPU_COLLECTIVES.value)
+    if _COORDINATOR.value:
+        jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+    elif _DISTRIBUTED.value:
+        jax.distributed.initialize()
+    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax and jax are chatty at INFO
+    logging.getLogger("emma_jax").setLevel(logging.INFO if jax.process_index() == 0 else logging.WARNING)
+
+    from emma_jax.training import loop
+
+    loop.train(_CONFIG.value, _WORKDIR.value, init_checkpoint=_INIT.value)
+
+
+if __name__ == "__main__":
+    app.run(main)

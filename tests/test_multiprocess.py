@@ -1,0 +1,92 @@
+"""A real two-process run (gloo CPU collectives, 2 fake devices each) trains, checkpoints, resumes,
+and agrees with a one-process run on 4 devices."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from emma_jax.training import checkpoints
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = 4
+CONFIG = textwrap.dedent(
+    f"""
+    from emma_jax.training.run_config import default_config
+
+    def get_config():
+        c = default_config()
+        c.model.overrides = {{"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128]}}
+        c.model.scan_layers = True
+        c.model.vocab_pad_multiple = 4
+        c.data.update(num_examples=16, num_frames=1, num_objects=3, text_length=5, target_length=4)
+        c.train.update(batch_size=8, num_steps={STEPS}, log_every=1, checkpoint_every=2, eval_every=2)
+        c.optimizer.update(peak_learning_rate=1e-2, warmup_steps=1, schedule_steps={STEPS})
+        c.parallel.update(data=2, model=2, rules="fsdp_tensor_parallel")
+        return c
+    """
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(devices: int) -> dict:
+    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
+
+
+def _two_processes(config: Path, workdir: Path, *overrides: str) -> list[tuple[str, str]]:
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "launch/pretrain.py", f"--config={config}", f"--workdir={workdir}", *overrides,
+             f"--coordinator_address=127.0.0.1:{port}", "--num_processes=2", f"--process_id={i}", "--cpu_collectives=gloo"],
+            cwd=REPO, env=_env(2), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for i in range(2)
+    ]
+    outputs = [p.communicate(timeout=400) for p in procs]
+    for p, (_, err) in zip(procs, outputs):
+        assert p.returncode == 0, err[-3000:]
+    return outputs
+
+
+def _losses(workdir: Path, key: str = "train/loss") -> dict[int, float]:
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r[key] for r in records if key in r}
+
+
+@pytest.mark.slow
+def test_two_processes_train_checkpoint_resume_and_match_one_process(tmp_path):
+    config = tmp_path / "run.py"
+    config.write_text(CONFIG)
+    one = tmp_path / "one"
+    single = subprocess.run([sys.executable, "launch/pretrain.py", f"--config={config}", f"--workdir={one}"],
+                            cwd=REPO, env=_env(4), capture_output=True, text=True, timeout=400)
+    assert single.returncode == 0, single.stderr[-3000:]
+
+    two = tmp_path / "two"
+    _two_processes(config, two, f"--config.train.num_steps={STEPS // 2}")
+    assert checkpoints.Checkpointer(two / "checkpoints").complete_steps() == [STEPS // 2]
+    (_, err0), _ = _two_processes(config, two)
+    assert f"resumed from step {STEPS // 2}" in err0
+    step_one = [line for line in (two / "metrics.jsonl").read_text().splitlines() if line.startswith('{"step": 1,')]
+    assert len(step_one) == 2  # the per-step loss and the log line, from process 0 only
+
+    np.testing.assert_allclose(list(_losses(two).values()), list(_losses(one).values()), atol=1e-6, rtol=0)
+    assert sorted(_losses(two)) == list(range(1, STEPS + 1))
+    np.testing.assert_allclose(_losses(two, "val/loss")[STEPS], _losses(one, "val/loss")[STEPS], atol=1e-6)
+    params_two, _ = checkpoints.load_params(two / "checkpoints")
+    params_one, _ = checkpoints.load_params(one / "checkpoints")
+    for a, b in zip(jax.tree.leaves(params_two), jax.tree.leaves(params_one)):
+        np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
