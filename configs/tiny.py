@@ -1,6 +1,10 @@
-"""The README's quick run: emma-tiny on a generated dataset, about a minute on a 2-core CPU.
+"""The README's quick run: emma-tiny pretrained on a generated dataset, about a minute on a 2-core CPU.
 
-python launch/pretrain.py --config=configs/tiny.py --workdir=/tmp/emma_tiny
+    python launch/pretrain.py --config=configs/tiny.py --workdir=runs/tiny
+
+The dataset (64 instances with captions, QA pairs, regions and scene graphs over random region
+features) and a small sentencepiece tokenizer are generated deterministically from
+`data.seed`; all seven pretraining tasks are mixed by the capped temperature sampler.
 """
 
 from emma_jax.training.run_config import default_config
@@ -10,7 +14,12 @@ def get_config():
     config = default_config()
     config.model.preset = "emma-tiny"
     config.model.scan_layers = True  # compiles faster on CPU
-    config.data.num_examples = 32
+    config.data.source = "generated"
+    config.data.num_examples = 64
+    config.data.num_validation_examples = 16
+    config.data.objects_per_frame = 8
+    config.data.text_length = 40
+    config.data.target_length = 24
     config.train.batch_size = 8
     config.train.num_steps = 300
     config.train.log_every = 25

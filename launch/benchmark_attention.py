@@ -15,7 +15,7 @@ from absl import app, flags
 from flax import linen as nn
 
 from emma_jax.configs import get_preset
-from emma_jax.data.batch import BatchShape, synthetic_batch
+from emma_jax.data.batch import ENCODER_INPUT_FIELDS, BatchShape, synthetic_batch
 from emma_jax.model import Emma
 
 _CONFIG = flags.DEFINE_string("config", "emma-small", "preset name")
@@ -23,19 +23,6 @@ _FRAMES = flags.DEFINE_list("frames", ["2", "10", "40"], "frames per example (36
 _BATCH = flags.DEFINE_integer("batch_size", 2, "examples per forward")
 _TEXT = flags.DEFINE_integer("text_length", 40, "text tokens")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per setting (after one compiling call)")
-
-ENCODER_INPUTS = (
-    "scene_features",
-    "scene_coordinates",
-    "scene_frame_tokens",
-    "object_features",
-    "object_coordinates",
-    "object_frame_tokens",
-    "visual_token_ids",
-    "language_token_ids",
-    "attention_mask",
-    "global_attention_mask",
-)
 
 
 def median_seconds(fn, repeats: int) -> float:
@@ -57,7 +44,7 @@ def main(argv):
     for frames in map(int, _FRAMES.value):
         shape = BatchShape(_BATCH.value, frames, 36 * frames, _TEXT.value, 2)
         batch = synthetic_batch(shape, objects_per_frame=36, seed=frames)
-        inputs = {k: batch[k] for k in ENCODER_INPUTS}
+        inputs = {k: batch[k] for k in ENCODER_INPUT_FIELDS}
         if variables is None:
             variables = nn.meta.unbox(Emma(config).init(jax.random.PRNGKey(0), **inputs, decoder_input_ids=batch["decoder_input_ids"]))
         outputs, seconds = {}, {}

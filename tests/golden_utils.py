@@ -8,22 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from emma_jax.configs import EmmaConfig
+from emma_jax.data.batch import ENCODER_INPUT_FIELDS
 
 GOLDEN_CASES = ("emma_small_public", "emma_small_multiframe_public")
-MODEL_INPUT_NAMES = (
-    "scene_features",
-    "scene_coordinates",
-    "scene_frame_tokens",
-    "object_features",
-    "object_coordinates",
-    "object_frame_tokens",
-    "visual_token_ids",
-    "language_token_ids",
-    "attention_mask",
-    "global_attention_mask",
-    "decoder_input_ids",
-    "decoder_attention_mask",
-)
 
 
 def load_golden(golden_dir: Path, name: str) -> tuple[EmmaConfig, dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -39,4 +26,4 @@ def load_golden(golden_dir: Path, name: str) -> tuple[EmmaConfig, dict[str, np.n
 
 
 def model_inputs(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k: arrays[k] for k in MODEL_INPUT_NAMES}
+    return {k: arrays[k] for k in ENCODER_INPUT_FIELDS + ("decoder_input_ids", "decoder_attention_mask")}

@@ -15,7 +15,7 @@ import pytest
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.convert import from_torch_state_dict
-from emma_jax.data.batch import BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
+from emma_jax.data.batch import ENCODER_INPUT_FIELDS, BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
 from emma_jax.evaluation import decoding
 from emma_jax.model import Emma
 from emma_jax.model.emma import init_variables
@@ -57,7 +57,7 @@ def tiny():
 
 def full_logits_fn(model, params, batch, length):
     """ids (N, length) -> logits (N, length, V) of the uncached model; N = B * beams."""
-    fields = {k: batch[k] for k in decoding.ENCODER_FIELDS}
+    fields = {k: batch[k] for k in ENCODER_INPUT_FIELDS}
     cross = batch.get("decoder_encoder_attention_mask")
 
     @jax.jit
@@ -333,7 +333,7 @@ def load_golden(golden_dir, case="emma_small_public"):
         state = {e["key"]: None for e in sidecar["weights"]["state_dict_keys"]}
         stored = {e["key"]: e["stored_as"] for e in sidecar["weights"]["state_dict_keys"]}
         arrays = {name: z[name] for name in set(stored.values())}
-        inputs = {k: z[k] for k in decoding.ENCODER_FIELDS}
+        inputs = {k: z[k] for k in ENCODER_INPUT_FIELDS}
     for key, name in stored.items():
         state[key] = arrays[aliases.get(name, name)]
     state = {k: v.astype(np.float32) if v.dtype == np.float16 else v for k, v in state.items()}

@@ -46,9 +46,9 @@ from emma_jax import vocabulary
 IGNORE_LABEL = -100
 FILLER_TASK_ID = -1
 
-# Every task a batch can hold, in the order of `task_id`. Pretraining tasks first (paper §3),
-# then the Dialog-guided Task Completion tasks.
-TASK_NAMES: tuple[str, ...] = (
+# Every task a batch can hold, in the order of `task_id`: the pretraining tasks (paper §3), then
+# the Dialog-guided Task Completion tasks.
+PRETRAINING_TASK_NAMES: tuple[str, ...] = (
     "mlm",
     "itm",
     "captioning",
@@ -56,13 +56,16 @@ TASK_NAMES: tuple[str, ...] = (
     "visual_grounding",
     "vqa",
     "relation_detection",
+)
+DOWNSTREAM_TASK_NAMES: tuple[str, ...] = (
     "contextual_routing",
     "action_execution",
     "downstream_visual_grounding",
 )
+TASK_NAMES: tuple[str, ...] = PRETRAINING_TASK_NAMES + DOWNSTREAM_TASK_NAMES
 
 FLOAT_FIELDS = ("scene_features", "scene_coordinates", "object_features", "object_coordinates")
-MODEL_INPUT_FIELDS = (
+ENCODER_INPUT_FIELDS = (
     "scene_features",
     "scene_coordinates",
     "scene_frame_tokens",
@@ -73,10 +76,9 @@ MODEL_INPUT_FIELDS = (
     "language_token_ids",
     "attention_mask",
     "global_attention_mask",
-    "decoder_input_ids",
-    "decoder_attention_mask",
-    "decoder_encoder_attention_mask",
 )
+DECODER_INPUT_FIELDS = ("decoder_input_ids", "decoder_attention_mask", "decoder_encoder_attention_mask")
+MODEL_INPUT_FIELDS = ENCODER_INPUT_FIELDS + DECODER_INPUT_FIELDS
 
 
 def task_id(name: str) -> int:
@@ -288,7 +290,7 @@ def synthetic_examples(
                 visual_token_ids=np.concatenate([vocabulary.FIRST_VIS_TOKEN_ID + np.arange(c) for c in n_per]),
                 language_token_ids=_random_sentence(rng, shape.text_length, vocab_size),
                 target_token_ids=_random_sentence(rng, shape.target_length, vocab_size),
-                task=TASK_NAMES[i % 7],
+                task=PRETRAINING_TASK_NAMES[i % len(PRETRAINING_TASK_NAMES)],
             )
         )
     return examples

@@ -27,21 +27,10 @@ import numpy as np
 from flax.linen import meta
 
 from emma_jax import vocabulary
+from emma_jax.data.batch import ENCODER_INPUT_FIELDS
 from emma_jax.model import Emma
 from emma_jax.model.emma import init_variables
 
-ENCODER_FIELDS = (
-    "scene_features",
-    "scene_coordinates",
-    "scene_frame_tokens",
-    "object_features",
-    "object_coordinates",
-    "object_frame_tokens",
-    "visual_token_ids",
-    "language_token_ids",
-    "attention_mask",
-    "global_attention_mask",
-)
 _NEG_INF = -jnp.inf
 _INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)
 _SELF_CACHE_LEAVES = ("cached_key", "cached_value")
@@ -469,7 +458,7 @@ def generate(
     if config.max_length > positions:
         raise ValueError(f"max_length {config.max_length} exceeds the model's {positions} decoder positions")
     vocab_size = model.config.vocab_size
-    inputs = {name: jnp.asarray(batch[name]) for name in ENCODER_FIELDS}
+    inputs = {name: jnp.asarray(batch[name]) for name in ENCODER_INPUT_FIELDS}
     batch_size = inputs["language_token_ids"].shape[0]
     prefix = _decoder_prefix(decoder_prefix, batch_size, config, vocab_size)
     cross_mask = batch.get("decoder_encoder_attention_mask")

@@ -13,20 +13,7 @@ import numpy as np
 
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
-
-ENCODER_INPUTS = (
-    "scene_features",
-    "scene_coordinates",
-    "scene_frame_tokens",
-    "object_features",
-    "object_coordinates",
-    "object_frame_tokens",
-    "visual_token_ids",
-    "language_token_ids",
-    "attention_mask",
-    "global_attention_mask",
-)
-
+from emma_jax.data.batch import ENCODER_INPUT_FIELDS
 
 def _check_shape(problems: list[str], name: str, array: np.ndarray, expected: tuple) -> None:
     if array.shape != expected:
@@ -47,7 +34,7 @@ def _in_range(ids: np.ndarray, first: int, count: int) -> np.ndarray:
 def validate_inputs(config: EmmaConfig, inputs: Mapping[str, Any]) -> None:
     """Raise ValueError listing every problem with `inputs` (the model's keyword arguments)."""
     arrays = {k: np.asarray(v) for k, v in inputs.items() if v is not None}
-    missing = [k for k in ENCODER_INPUTS if k not in arrays]
+    missing = [k for k in ENCODER_INPUT_FIELDS if k not in arrays]
     if missing:
         raise ValueError(f"missing model inputs: {missing}")
     problems: list[str] = []

@@ -27,6 +27,7 @@ from emma_jax.model import Emma, init_variables
 from emma_jax.training import checkpoints, parallel
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.optimizer import Optimizer, make_optimizer
+from emma_jax.training.pretraining_data import pretraining_datasets
 from emma_jax.training.run_config import model_config, optimizer_config, validate
 from emma_jax.training.state import TrainState, create_train_state
 from emma_jax.training.step import eval_step, train_step
@@ -70,12 +71,19 @@ class SyntheticBatches:
     def restore(self, position: dict[str, int]) -> None:
         self.next_batch = int(position["next_batch"])
 
+    def close(self) -> None:
+        """Nothing to stop (the pipeline sources stop their prefetching here)."""
 
-def make_datasets(config: ml_collections.ConfigDict, model_cfg: EmmaConfig) -> tuple[SyntheticBatches, list[Batch]]:
-    """The training stream and the validation batches of a run (synthetic source)."""
+
+def make_datasets(
+    config: ml_collections.ConfigDict, model_cfg: EmmaConfig, workdir: str | None = None
+) -> tuple[Iterator[Batch], list[Batch]]:
+    """The training stream (with `state()` / `restore()`) and the validation batches of a run."""
     d = config.data
     if d.source != "synthetic":
-        raise ValueError(f"data.source {d.source!r} is not supported by this launcher yet; use 'synthetic'")
+        if workdir is None:
+            raise ValueError(f"data.source {d.source!r} needs the run's workdir")
+        return pretraining_datasets(config, workdir, jax.process_index(), jax.process_count())
     shape = BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
     kw = dict(
         vocab_size=model_cfg.vocab_size,
@@ -349,7 +357,7 @@ def train(
     """Train (or resume from the workdir's checkpoints) to `train.num_steps`."""
     setup = build(config)
     t = config.train
-    train_data, val_batches = make_datasets(config, setup.model_config)
+    train_data, val_batches = make_datasets(config, setup.model_config, workdir)
     checkpointer = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=t.keep_checkpoints)
     writer = MetricWriter(workdir)
     saved_config = {"model": setup.model_config.to_dict(), "run": json.loads(config.to_json())}
@@ -427,6 +435,7 @@ def train(
                 on_step(step)
         flush()
     finally:
+        train_data.close()
         checkpointer.close()
         writer.close()
     return TrainResult(host_state(setup, state), losses)

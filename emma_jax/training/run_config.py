@@ -12,10 +12,14 @@ from typing import Any
 import ml_collections
 
 from emma_jax.configs import EmmaConfig, get_preset
+from emma_jax.data.batch import PRETRAINING_TASK_NAMES
+from emma_jax.data.tasks.downstream import downstream_settings
 from emma_jax.training.optimizer import DECAY_MASKS, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
 
 PARALLEL_MODES = ("jit", "pmap")
+DATA_SOURCES = ("synthetic", "generated", "tfds")
+MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -32,14 +36,27 @@ def default_config() -> ml_collections.ConfigDict:
         vocab_pad_multiple=1,  # round the vocabulary up so a sharded vocab axis divides
     )
     c.data = dict(
-        source="synthetic",  # a deterministic generated dataset; nothing to download
-        num_examples=64,  # synthetic training pool, cycled in order
+        # "synthetic": a fixed pool of random token examples (tests); "generated": instances made
+        # from the seed, through the seven pretraining tasks; "tfds": a dataset under `dir`.
+        source="synthetic",
+        num_examples=64,  # synthetic examples / generated instances for training
         num_validation_examples=16,
-        num_frames=2,
+        num_frames=2,  # synthetic: frames and objects of the one bucket
         num_objects=8,
         text_length=12,
         target_length=8,
         seed=0,
+        dir="",  # tfds: the folder launch/build_dataset.py wrote
+        train_split="train",
+        validation_split="validation",
+        tokenizer="",  # released BPE folder or sentencepiece .model; generated: trained if empty
+        tasks=PRETRAINING_TASK_NAMES,
+        bucket_frames=(1,),  # one bucket per frame count, objects_per_frame regions each
+        objects_per_frame=36,
+        cap_ratio=3.0,  # R of the capped temperature sampler (0: uncapped)
+        temperature=1.0,
+        mixing="example",  # "example", "epoch" (the original's capped mode) or "batch"
+        num_workers=0,  # grain worker processes making batches (0: threads of this process)
     )
     c.train = dict(
         batch_size=8,  # global batch
@@ -64,6 +81,7 @@ def default_config() -> ml_collections.ConfigDict:
         clip_norm=1.0,
         freeze_pad_row=True,  # pretraining: pad row has padding_idx; False after a vocabulary resize
     )
+    c.downstream = downstream_settings()  # the DTC recipes' settings (configs/dtc_*.py)
     c.parallel = dict(
         mode="jit",  # jit over a (data, model) mesh, or pmap data parallelism
         data=-1,  # data-parallel size; -1: all devices the model axis leaves
@@ -117,6 +135,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     choices = {
         "optimizer.decay_mask": (config.optimizer.decay_mask, DECAY_MASKS),
         "parallel.mode": (config.parallel.mode, PARALLEL_MODES),
+        "data.source": (config.data.source, DATA_SOURCES),
+        "data.mixing": (config.data.mixing, MIXING),
         "model.dtype": (config.model.dtype, DTYPES),
         "model.param_dtype": (config.model.param_dtype, DTYPES),
     }

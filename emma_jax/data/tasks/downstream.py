@@ -42,7 +42,7 @@ GROUNDING_PROMPT = "Find the object: {caption}"
 ROUTING_PROMPT = "Predict the system act: {instruction}"
 
 ACT, SEARCH = "<act>", "<search>"
-ONE_MATCH, NO_MATCH, TOO_MANY_MATCHES, MISSING_INVENTORY = vocabulary.CR_TOKENS[2:]
+ONE_MATCH, NO_MATCH, TOO_MANY_MATCHES = vocabulary.CR_TOKENS[2:5]
 # Question targets the original never turns into a clarification label.
 UNROUTED_QUESTION_TARGETS = frozenset({"water", "door", "office", "room"})
 QUESTION_ROUTES = {QUESTION_LOCATION: ACT + NO_MATCH, QUESTION_DISAMBIGUATION: ACT + TOO_MANY_MATCHES}
@@ -129,13 +129,16 @@ def choose_clarification(instance: SimBotInstance, rng: np.random.Generator | No
 
 # --- regions ------------------------------------------------------------------------------
 
+def _area(boxes: np.ndarray) -> np.ndarray:
+    return (boxes[..., 2] - boxes[..., 0]) * (boxes[..., 3] - boxes[..., 1])
+
+
 def box_ious(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """IoU of one xyxy box with each of (N, 4) boxes; 0 where they do not intersect."""
     low = np.maximum(box[:2], boxes[:, :2])
     high = np.minimum(box[2:], boxes[:, 2:])
     inter = np.prod(np.clip(high - low, 0, None), axis=-1)
-    area = lambda b: (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])  # noqa: E731
-    union = area(box) + area(boxes) - inter
+    union = _area(box) + _area(boxes) - inter
     return np.where(inter > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
@@ -378,6 +381,10 @@ def grounding_object(action: SimBotAction, rng: np.random.Generator | None, *, i
     ids = list(obj["id"])
     selected = action.data.get("selected_object")
     if selected is not None:
+        if selected["id"] not in ids:
+            raise InvalidSimBotInstanceError(
+                f"instance {instance_id}: selected object {selected['id']} is not among the Search candidates {ids}"
+            )
         index = ids.index(selected["id"])
     else:
         index = int(rng.integers(len(ids))) if rng is not None else 0
@@ -404,7 +411,7 @@ def format_visual_grounding(
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
 ) -> DownstreamExample:
-    """The VG example of an instruction's last action on its first frame (as the original).
+    """The VG example of an instruction's last action on its target frame (Search: frame 0).
 
     Target: `<frame_token_1> <vis_token_n> <stop>.` or `no {object} <stop>.`. With probability
     `negative_proba` (needs `rng`) a positive becomes a negative: the frame is swapped for one
@@ -414,7 +421,7 @@ def format_visual_grounding(
     action = instance.actions[-1]
     object_id, box = grounding_object(action, rng, instance_id=iid)
     name = names.readable(object_id)
-    frame = _select_frame(frames, 0, instance_id=iid, action=action)
+    frame = _select_frame(frames, action.frame_index, instance_id=iid, action=action)
     if box is not None and _draw(rng, negative_proba):
         negative = _negative_for(object_id, names, negative_pool, rng)
         if negative is not None:
@@ -634,6 +641,54 @@ def synthetic_simbot_example(
     return row, frames
 
 
+def example_weights(groups: Sequence[str], temperature: float) -> np.ndarray:
+    """The original's `compute_weights`: each example of group g weighs c_g^(-1/T) / sum_h c_h^(-1/T).
+
+    Drawing with these weights (with replacement) gives group g an expected share proportional
+    to c_g^(1 - 1/T) (reference §5).
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    names, index, counts = np.unique(np.asarray(groups), return_inverse=True, return_counts=True)
+    per_group = counts.astype(np.float64) ** (-1.0 / temperature)
+    return (per_group / per_group.sum())[index]
+
+
+# --- run settings -------------------------------------------------------------------------
+
+def downstream_settings(**overrides) -> dict:
+    """Every key of a recipe's `downstream` config tree with its default (configs/dtc_*.py).
+
+    tasks: which formatters feed the run; *_db: SimBot instruction databases; features_dir:
+    the `{mission_id}_action{id}.pt` files; arena_definitions: the object-name tables;
+    weight_temperature: the weighted sampler's T (reference §5: groups are AE last-action
+    types and CR intents); init_checkpoint: pretrained or converted parameters, the vocabulary
+    resized to the preset's variant.
+    """
+    settings = dict(
+        tasks=(ROUTING_TASK, ACTION_TASK, GROUNDING_TASK),
+        train_db="",
+        valid_db="",
+        features_dir="",
+        arena_definitions="",
+        init_checkpoint="",
+        max_frames=15,
+        max_text_tokens=MAX_TEXT_TOKENS,
+        max_target_tokens=MAX_TEXT_TOKENS,
+        shuffle_objects=False,
+        negative_proba=0.5,
+        temporal_masks=False,
+        weighted_sampling=True,
+        weight_temperature=1.3,
+        num_beams=5,
+        max_generated_length=25,
+    )
+    unknown = set(overrides) - set(settings)
+    if unknown:
+        raise KeyError(f"unknown downstream settings {sorted(unknown)}; expected {sorted(settings)}")
+    return {**settings, **overrides}
+
+
 __all__ = [
     "ACTION_PROMPT",
     "ACTION_TASK",
@@ -651,6 +706,8 @@ __all__ = [
     "action_target_text",
     "box_ious",
     "choose_clarification",
+    "downstream_settings",
+    "example_weights",
     "clarification_text",
     "format_action_execution",
     "format_contextual_routing",

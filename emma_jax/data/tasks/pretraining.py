@@ -29,20 +29,12 @@ from typing import Mapping, Protocol, Sequence
 import numpy as np
 
 from emma_jax import vocabulary
-from emma_jax.data.batch import EncodedExample
+from emma_jax.data.batch import PRETRAINING_TASK_NAMES, EncodedExample
 from emma_jax.data.instances import Instance, Region
 
 _MASK = vocabulary.SPECIAL_TOKENS[vocabulary.MASK_ID]
 
-PRETRAINING_TASKS: tuple[str, ...] = (
-    "mlm",
-    "itm",
-    "captioning",
-    "dense_captioning",
-    "visual_grounding",
-    "vqa",
-    "relation_detection",
-)
+PRETRAINING_TASKS = PRETRAINING_TASK_NAMES
 
 # The original's prompt templates (`pretrain_instances/datamodels.py`), sampled uniformly.
 TEMPLATES: Mapping[str, tuple[str, ...]] = {

@@ -1,0 +1,198 @@
+"""One pure step of the DTC agent, what an Alexa Arena client calls once per turn.
+
+`step` routes an instruction with Contextual Routing (its first tokens constrained to
+`<s>`, `<act>|<search>`, a match token), then runs Action Execution on every frame seen so far
+(`<act><one_match>`) or Visual Grounding on each current frame (`<search>`), and returns the
+decision and the decoded action parsed into (action, object, frame index, visual token index).
+Any other CR outcome (`<no_match>`, `<too_many_matches>`, `<missing_inventory>`) asks the
+client to clarify. Inputs are built exactly as the training examples (emma_jax.data.tasks.downstream)
+and as the original's API input builders: the decoder is prompted with the actions so far.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from emma_jax import vocabulary
+from emma_jax.data.batch import BatchShape, EncodedExample, collate
+from emma_jax.data.instances import Frame
+from emma_jax.data.sources.simbot import ClarificationQA
+from emma_jax.data.tasks import downstream as ds
+from emma_jax.evaluation import decoding
+from emma_jax.evaluation.downstream import ParsedAction, clean, parse_action, routing_decision, split_actions
+
+ROUTE_ACT, ROUTE_SEARCH, ROUTE_CLARIFY = "act", "search", "clarify"
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A model and its parameters; the modular agent has two, the unified one the same twice."""
+
+    model: Any  # emma_jax.model.Emma
+    params: Mapping[str, Any]
+    variant: str  # vocabulary variant of the model: cr, action or combined
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Decoding lengths count the start token and the prompt (HF's `max_length`)."""
+
+    max_text_tokens: int = ds.MAX_TEXT_TOKENS
+    routing_max_length: int = 16
+    action_max_new_tokens: int = 24
+    grounding_max_length: int = 12
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentStep:
+    """The routed decision and, for act/search, the parsed action.
+
+    `action.frame_index` is 1-based: for act, over `history_frames + frames`; for search, over
+    the current `frames` (the grounded frame). `object_name` is the CR output's object.
+    """
+
+    route: str
+    routing_output: str
+    match: str
+    object_name: str | None
+    output: str | None = None
+    action: ParsedAction | None = None
+
+
+def _example(frames: Sequence[Frame], text: str, tokenizer, task: str, max_text_tokens: int) -> EncodedExample:
+    visual = ds.visual_arrays(frames, instance_id="agent")
+    return EncodedExample(
+        **visual,
+        language_token_ids=np.asarray(tokenizer.encode(text, max_length=max_text_tokens), np.int32),
+        target_token_ids=np.asarray([vocabulary.BOS_ID, vocabulary.EOS_ID], np.int32),
+        task=task,
+    )
+
+
+def _batch(examples: Sequence[EncodedExample], max_text_tokens: int) -> dict[str, np.ndarray]:
+    shape = BatchShape(
+        batch_size=len(examples),
+        num_frames=max(len(e.scene_features) for e in examples),
+        num_objects=max(len(e.object_features) for e in examples),
+        text_length=max_text_tokens,
+        target_length=2,
+    )
+    return collate(examples, shape)
+
+
+def _generate(policy: Policy, batch, max_length: int, *, prefix=None, allowed=None) -> np.ndarray:
+    cfg = decoding.DecodingConfig(max_length=max_length)
+    out = decoding.generate(policy.model, policy.params, batch, cfg, decoder_prefix=prefix, allowed_tokens=allowed)
+    return np.asarray(out.tokens)
+
+
+def action_prompt_ids(previous_actions: Sequence[str], tokenizer, max_text_tokens: int) -> np.ndarray:
+    """The decoder prefix: `[2, <s>, previous actions…]` (the encoding shifted right, `</s>` dropped)."""
+    if not previous_actions:
+        return np.array([[vocabulary.EOS_ID]], np.int32)
+    ids = tokenizer.encode(" ".join(previous_actions), max_length=max_text_tokens)
+    return np.array([[vocabulary.EOS_ID] + ids[:-1]], np.int32)
+
+
+def route(
+    policy: Policy, frames: Sequence[Frame], instruction: str, inventory: str, tokenizer, config: AgentConfig
+) -> tuple[str, str, str, str | None]:
+    """CR on the current frames: (route, decoded output, match class, object name)."""
+    text = ds.routing_source_text(instruction, inventory)
+    batch = _batch([_example(frames, text, tokenizer, ds.ROUTING_TASK, config.max_text_tokens)], config.max_text_tokens)
+    allowed = decoding.allowed_token_mask(
+        policy.model.config.vocab_size, decoding.contextual_routing_first_tokens(policy.variant)
+    )
+    tokens = _generate(policy, batch, config.routing_max_length, allowed=allowed)
+    output = clean(tokenizer.decode(tokens[0].tolist()))
+    kind, match = routing_decision(output)
+    name = output.split(" ", 1)[1].strip() if " " in output else None
+    if kind == "<search>":
+        return ROUTE_SEARCH, output, match, name
+    if kind == "<act>" and match == ds.ONE_MATCH:
+        return ROUTE_ACT, output, match, name
+    return ROUTE_CLARIFY, output, match, name
+
+
+def act(
+    policy: Policy,
+    frames: Sequence[Frame],
+    instruction: str,
+    inventory: str,
+    clarification: ClarificationQA | None,
+    previous_actions: Sequence[str],
+    tokenizer,
+    config: AgentConfig,
+) -> tuple[str, ParsedAction | None]:
+    """AE over every frame so far; returns the next action's text and its parse."""
+    text = ds.action_source_text(instruction, inventory, clarification, instance_id="agent")
+    batch = _batch([_example(frames, text, tokenizer, ds.ACTION_TASK, config.max_text_tokens)], config.max_text_tokens)
+    prefix = action_prompt_ids(previous_actions, tokenizer, config.max_text_tokens)
+    max_length = prefix.shape[1] + config.action_max_new_tokens
+    tokens = _generate(policy, batch, max_length, prefix=prefix)
+    actions = split_actions(tokenizer.decode(tokens[0, prefix.shape[1] :].tolist()))
+    output = actions[0] if actions else ""
+    return output, parse_action(output) if output else None
+
+
+def ground(
+    policy: Policy, frames: Sequence[Frame], instruction: str, inventory: str, tokenizer, config: AgentConfig
+) -> tuple[str, ParsedAction | None]:
+    """VG on each current frame alone; the first frame with a visual token wins."""
+    text = ds.grounding_source_text(instruction, inventory)
+    examples = [_example([f], text, tokenizer, ds.GROUNDING_TASK, config.max_text_tokens) for f in frames]
+    tokens = _generate(policy, _batch(examples, config.max_text_tokens), config.grounding_max_length)
+    outputs = [clean(tokenizer.decode(row.tolist())) for row in tokens]
+    for index, output in enumerate(outputs, 1):
+        parsed = parse_action(f"search {output}") if "<vis_token_" in output else None
+        if parsed is not None:
+            return output, dataclasses.replace(parsed, frame_index=index)
+    return outputs[0], None
+
+
+def step(
+    *,
+    frames: Sequence[Frame],
+    instruction: str,
+    router: Policy,
+    actor: Policy,
+    tokenizer,
+    history_frames: Sequence[Frame] = (),
+    clarification: ClarificationQA | None = None,
+    previous_actions: Sequence[str] = (),
+    inventory: str = ds.EMPTY_INVENTORY,
+    config: AgentConfig = AgentConfig(),
+) -> AgentStep:
+    """Route the instruction, then act or ground; pure (no state kept between calls)."""
+    if not frames:
+        raise ValueError("agent step needs at least one current frame")
+    decision, output, match, name = route(router, frames, instruction, inventory, tokenizer, config)
+    if decision == ROUTE_ACT:
+        text, action = act(
+            actor, list(history_frames) + list(frames), instruction, inventory, clarification, previous_actions, tokenizer, config
+        )
+        return AgentStep(decision, output, match, name, text, action)
+    if decision == ROUTE_SEARCH:
+        text, action = ground(actor, frames, instruction, inventory, tokenizer, config)
+        if action is not None:
+            action = dataclasses.replace(action, object=name)
+        return AgentStep(decision, output, match, name, text, action)
+    return AgentStep(decision, output, match, name)
+
+
+__all__ = [
+    "AgentConfig",
+    "AgentStep",
+    "Policy",
+    "ROUTE_ACT",
+    "ROUTE_CLARIFY",
+    "ROUTE_SEARCH",
+    "act",
+    "action_prompt_ids",
+    "ground",
+    "route",
+    "step",
+]

@@ -1,0 +1,165 @@
+"""The training loop's pretraining input: the seven tasks over instances, through the grain pipeline.
+
+Two sources share one path (`data.source`):
+- "generated": a deterministic instance dataset made from `data.seed` (no files), with a tiny
+  sentencepiece tokenizer trained on its text into `<workdir>/tokenizer` unless
+  `data.tokenizer` names one. The README's quick run uses it.
+- "tfds": an ArrayRecord dataset written by `launch/build_dataset.py` under `data.dir`, with
+  the tokenizer at `data.tokenizer` (the released BPE folder or a sentencepiece model).
+Batches follow the batch contract; their position is the sampler state, stored in checkpoints.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Iterator
+
+import ml_collections
+
+from emma_jax.data import instances as inst
+from emma_jax.data import pipeline as pl
+from emma_jax.data import synthetic, tfds_builder
+from emma_jax.data.batch import BatchShape
+from emma_jax.data.tasks.pretraining import LengthLimits
+from emma_jax.data.tokenizer import Tokenizer, load_tokenizer, train_sentencepiece
+
+logger = logging.getLogger(__name__)
+GENERATED_TOKENIZER_PIECES = 600  # enough for the generated word list; ids stay below any EMMA vocabulary
+
+
+class PipelineBatches:
+    """The training stream: a `PretrainingPipeline` whose position is a plain dict."""
+
+    def __init__(self, pipeline: pl.PretrainingPipeline):
+        self.pipeline = pipeline
+
+    def __iter__(self) -> Iterator[dict]:
+        return self
+
+    def __next__(self) -> dict:
+        return next(self.pipeline)
+
+    def state(self) -> dict:
+        return self.pipeline.state.to_dict()
+
+    def restore(self, position: dict) -> None:
+        self.pipeline.restore(pl.SamplerState.from_dict(position))
+
+    def close(self) -> None:
+        self.pipeline.close()
+
+
+def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[str]:
+    """Every caption, question, answer and region description of a generated split."""
+    records, _ = split
+    lines = []
+    for i in range(len(records)):
+        x = inst.record_to_instance(records[i])
+        lines += list(x.captions) + [r.caption for r in x.regions]
+        lines += [q.question for q in x.qa_pairs] + [a for q in x.qa_pairs for a in q.answers]
+        lines += [o.name for o in x.objects]
+    return [line for line in lines if line.strip()]
+
+
+def _generated_tokenizer(split, workdir: str) -> Tokenizer:
+    """A sentencepiece model trained on the generated split's text (deterministic, one thread)."""
+    directory = Path(workdir) / "tokenizer"
+    model = directory / "sentencepiece.model"
+    if not model.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        text = directory / "generated_text.txt"
+        text.write_text("\n".join(_split_text(split)) + "\n")
+        train_sentencepiece(text, directory / "sentencepiece", vocab_size=GENERATED_TOKENIZER_PIECES)
+        logger.info("trained a %d-piece sentencepiece tokenizer on the generated text: %s", GENERATED_TOKENIZER_PIECES, model)
+    return load_tokenizer(model)
+
+
+def _splits(d: ml_collections.ConfigDict):
+    """(train, validation) as (records, index) pairs of the configured source."""
+    if d.source == "generated":
+        kw = dict(max_regions=d.objects_per_frame, max_frames=max(d.bucket_frames))
+        return (
+            synthetic.synthetic_split(d.num_examples, seed=d.seed, **kw),
+            synthetic.synthetic_split(d.num_validation_examples, seed=d.seed + 1, **kw),
+        )
+    if not d.dir:
+        raise ValueError("data.source='tfds' needs data.dir, the folder launch/build_dataset.py wrote")
+    builder = tfds_builder.load(d.dir)
+    sources = builder.as_data_source()
+    for split in (d.train_split, d.validation_split):
+        if split not in sources:
+            raise ValueError(f"{d.dir}: no split {split!r}; the dataset has {sorted(sources)}")
+    index = builder.info.metadata
+    return (sources[d.train_split], index[d.train_split]), (sources[d.validation_split], index[d.validation_split])
+
+
+def _tasks(d: ml_collections.ConfigDict, index: tfds_builder.SplitIndex) -> tuple[str, ...]:
+    """The configured tasks that have examples in the training split."""
+    present = tuple(t for t in d.tasks if index.task_sizes.get(t, 0) > 0)
+    missing = sorted(set(d.tasks) - set(present))
+    if missing:
+        logger.warning("tasks %s have no examples in the training split and are left out", missing)
+    if not present:
+        raise ValueError(f"none of the tasks {list(d.tasks)} has examples in the training split")
+    return present
+
+
+def pretraining_datasets(
+    config: ml_collections.ConfigDict, workdir: str, process_index: int, process_count: int
+) -> tuple[PipelineBatches, list[dict]]:
+    """The training stream and the validation batches (each example once) of a run."""
+    d, batch_size = config.data, config.train.batch_size
+    train_split, val_split = _splits(d)
+    tokenizer = load_tokenizer(d.tokenizer) if d.tokenizer else None
+    if tokenizer is None:
+        if d.source != "generated":
+            raise ValueError("data.tokenizer must name a tokenizer (the released BPE folder or a sentencepiece .model)")
+        tokenizer = _generated_tokenizer(train_split, workdir)
+    local_batch = batch_size // process_count
+    buckets = tuple(
+        BatchShape(local_batch, f, f * d.objects_per_frame, d.text_length, d.target_length) for f in sorted(set(d.bucket_frames))
+    )
+    limits = LengthLimits(max_text_tokens=d.text_length, max_target_tokens=d.target_length)
+    tasks = _tasks(d, train_split[1])
+
+    def example_fn(split):
+        return pl.pretraining_example_fn(tokenizer, pl.negative_pool(*split), limits=limits)
+
+    pipeline = pl.PretrainingPipeline(
+        *train_split,
+        example_fn(train_split),
+        pl.PipelineConfig(
+            global_batch_size=batch_size,
+            buckets=buckets,
+            tasks=tasks,
+            cap_ratio=d.cap_ratio or None,
+            temperature=d.temperature,
+            mixing=d.mixing,
+            seed=d.seed,
+            num_workers=d.num_workers,
+        ),
+        process_index=process_index,
+        process_count=process_count,
+    )
+    val_tasks = tuple(t for t in tasks if val_split[1].task_sizes.get(t, 0) > 0)
+    validation = list(
+        pl.ordered_batches(
+            *val_split,
+            example_fn(val_split),
+            buckets,
+            tasks=val_tasks,
+            seed=d.seed,
+            process_index=process_index,
+            process_count=process_count,
+        )
+    )
+    logger.info(
+        "pretraining data (%s): tasks %s, %d validation batches, tokenizer %s",
+        d.source,
+        {t: train_split[1].task_sizes[t] for t in tasks},
+        len(validation),
+        os.fspath(d.tokenizer) if d.tokenizer else "generated",
+    )
+    return PipelineBatches(pipeline), validation
