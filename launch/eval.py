@@ -5,7 +5,7 @@ DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step 
 (predictions beside their inputs) and TensorBoard scalars under --workdir (default: the run's
 workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
 the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
-(a tokenizer path for `load_tokenizer`); without it ids are shown as `#id`.
+(a tokenizer path for `load_tokenizer`; default: the run's); without one, ids are shown as `#id`.
 """
 
 from __future__ import annotations
@@ -60,15 +60,16 @@ def main(argv) -> None:
     model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
     decoding.check_params(params, model)
 
-    batches = evaluate.batches_from_examples(_validation_examples(config, model_cfg), _batch_shape(config))
+    batches = _validation_batches(config, model_cfg, run_dir)
     max_length = _MAX_LENGTH.value or config.data.target_length + 1
     decoding_config = decoding.DecodingConfig(
         max_length=max_length, min_length=_MIN_LENGTH.value, num_beams=_NUM_BEAMS.value,
         length_penalty=_LENGTH_PENALTY.value,
     )
     decode_text = evaluate.ids_to_text
-    if _TOKENIZER.value:
-        tokenizer = load_tokenizer(_TOKENIZER.value, variant=_vocabulary_variant(model_cfg.vocab_size))
+    tokenizer_path = _tokenizer_path(config, run_dir)
+    if tokenizer_path:
+        tokenizer = load_tokenizer(tokenizer_path, variant=_vocabulary_variant(model_cfg.vocab_size))
         decode_text = lambda ids: tokenizer.decode(list(ids), skip_special_tokens=False)
     report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
                                decode_text=decode_text, samples_per_task=_SAMPLES.value)
@@ -84,17 +85,28 @@ def _batch_shape(config):
     return BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
 
 
-def _validation_examples(config, model_cfg):
-    """The run's validation pool, as the training loop draws it (synthetic source, seed + 1)."""
+def _validation_batches(config, model_cfg, run_dir: str) -> list:
+    """The run's validation batches, as the training loop makes them (each example once)."""
     from emma_jax.data.batch import synthetic_examples
+    from emma_jax.evaluation import evaluate
+    from emma_jax.training.pretraining_data import pretraining_datasets
 
     d = config.data
     if d.source != "synthetic":
-        raise ValueError(f"data.source {d.source!r} is not supported by this launcher yet; use 'synthetic'")
-    return synthetic_examples(
+        train, validation = pretraining_datasets(config, run_dir, process_index=0, process_count=1)
+        train.close()
+        return validation
+    examples = synthetic_examples(
         d.num_validation_examples, _batch_shape(config), seed=d.seed + 1, vocab_size=model_cfg.vocab_size,
         scene_features_dim=model_cfg.scene_features_dim, object_features_dim=model_cfg.object_features_dim,
     )
+    return evaluate.batches_from_examples(examples, _batch_shape(config))
+
+
+def _tokenizer_path(config, run_dir: str) -> str | None:
+    """--tokenizer, else the run's: data.tokenizer or the one a generated run trained."""
+    generated = os.path.join(run_dir, "tokenizer", "sentencepiece.model")
+    return _TOKENIZER.value or config.data.tokenizer or (generated if os.path.exists(generated) else None)
 
 
 def _latest_step(checkpoints, checkpoint_dir: str) -> int:

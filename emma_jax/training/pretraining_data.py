@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from pathlib import Path
 from typing import Iterator
 
@@ -22,7 +23,7 @@ from emma_jax.data import instances as inst
 from emma_jax.data import pipeline as pl
 from emma_jax.data import synthetic, tfds_builder
 from emma_jax.data.batch import BatchShape
-from emma_jax.data.tasks.pretraining import LengthLimits
+from emma_jax.data.tasks.pretraining import TEMPLATES, LengthLimits
 from emma_jax.data.tokenizer import Tokenizer, load_tokenizer, train_sentencepiece
 
 logger = logging.getLogger(__name__)
@@ -52,9 +53,9 @@ class PipelineBatches:
 
 
 def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[str]:
-    """Every caption, question, answer and region description of a generated split."""
+    """The task prompts and every caption, question, answer and region description of a split."""
     records, _ = split
-    lines = []
+    lines = [re.sub(r"\{[^}]*\}", "", prompt) for prompts in TEMPLATES.values() for prompt in prompts]
     for i in range(len(records)):
         x = inst.record_to_instance(records[i])
         lines += list(x.captions) + [r.caption for r in x.regions]
