@@ -378,3 +378,11 @@ def test_validate_instance_rejects_unordered_box_and_too_many_regions():
                       np.zeros(101, np.int32), 10, 10)
     with pytest.raises(inst.InvalidInstanceError, match="101 regions in a frame, expected 1..100"):
         inst.validate_instance(inst.Instance("many", "image", (many,)))
+
+
+def test_annotation_boxes_overshooting_by_a_pixel_are_clipped_farther_ones_kept():
+    assert inst.normalise_box_xyxy((-1.5, 0.0, 101.0, 50.0), 100, 50) == (0.0, 0.0, 1.0, 1.0)
+    far = inst.normalise_box_xyxy((0.0, 0.0, 110.0, 50.0), 100, 50)
+    assert far[2] == 1.1
+    with pytest.raises(inst.InvalidInstanceError, match="outside the image"):
+        inst.check_boxes(np.array([far]), item="instance 'x'", what="annotated region")

@@ -22,6 +22,7 @@ SCENE_FEATURES_DIM = 1024
 REGION_FEATURES_DIM = 2048
 MAX_REGIONS_PER_FRAME = 100  # one `<vis_token_n>` per region, n = 1..100
 BOX_TOLERANCE = 1e-3  # normalised coordinates may overshoot [0, 1] by rounding only
+PIXEL_TOLERANCE = 2.0  # pixels an annotation box may overshoot its image before it is an error
 
 MediaType = Literal["image", "video"]
 
@@ -100,9 +101,22 @@ class Instance:
     relations: tuple[Relation, ...] = ()
 
 
+def _clip_overshoot(value: float, size: float) -> float:
+    """A coordinate at most PIXEL_TOLERANCE outside [0, size] moved onto the border; others kept."""
+    if -PIXEL_TOLERANCE <= value <= size + PIXEL_TOLERANCE:
+        return min(max(value, 0.0), size)
+    return value
+
+
 def normalise_box_xyxy(box_xyxy, width: float, height: float) -> tuple[float, float, float, float]:
-    """Absolute-pixel xyxy -> normalised xyxy (x / width, y / height)."""
+    """Absolute-pixel xyxy -> normalised xyxy (x / width, y / height).
+
+    Annotation boxes (Visual Genome's especially) often overshoot the image by a pixel or two;
+    such coordinates are clipped to the border. Farther ones are kept, so `check_boxes` refuses them.
+    """
     x1, y1, x2, y2 = (float(v) for v in box_xyxy)
+    x1, x2 = (_clip_overshoot(x, width) for x in (x1, x2))
+    y1, y2 = (_clip_overshoot(y, height) for y in (y1, y2))
     return (x1 / width, y1 / height, x2 / width, y2 / height)
 
 
