@@ -17,13 +17,11 @@ from flax import linen as nn
 from emma_jax.configs import EmmaConfig
 from emma_jax.model.attention import cached_attention, dot_product_attention
 from emma_jax.model.layers import (
-    EMBED,
-    POSITIONS,
     ExampleDropout,
+    PositionTable,
     feed_forward,
     head_projection,
     layer_norm,
-    normal_init,
     output_projection,
 )
 
@@ -175,17 +173,12 @@ class Decoder(nn.Module):
             self_allowed = jnp.broadcast_to(self_allowed[None], (batch, length, max_decode_length))
         else:
             cache_index = None
-            positions = jnp.arange(length)
             self_allowed = _self_attention_allowed(decoder_attention_mask, batch, length)
         cross_allowed = _cross_attention_allowed(cross_attention_mask, length, cache_index)
 
-        position_embeds = nn.Embed(
-            cfg.max_decoder_position_embeddings,
-            cfg.d_model,
-            embedding_init=normal_init(cfg.init_std, (POSITIONS, EMBED)),
-            name="embed_positions",
-            **kw,
-        )(positions)
+        position_embeds = PositionTable(
+            cfg.max_decoder_position_embeddings, cfg.d_model, cfg.init_std, name="embed_positions", **kw
+        )(length, 0 if cache_index is None else cache_index)
         y = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)(token_embeds + position_embeds[None])
         y = ExampleDropout(cfg.dropout)(y, example_ids, deterministic)
 

@@ -11,12 +11,10 @@ from flax import linen as nn
 from emma_jax.configs import EmmaConfig
 from emma_jax.model import attention
 from emma_jax.model.layers import (
-    EMBED,
-    POSITIONS,
     ExampleDropout,
+    PositionTable,
     head_projection,
     layer_norm,
-    normal_init,
     output_projection,
     feed_forward,
 )
@@ -126,13 +124,9 @@ class Encoder(nn.Module):
         layernorm_embedding = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)
 
         text_length = text_token_embeds.shape[1]
-        positions = nn.Embed(
-            cfg.max_encoder_position_embeddings,
-            cfg.d_model,
-            embedding_init=normal_init(cfg.init_std, (POSITIONS, EMBED)),
-            name="embed_text_positions",
-            **kw,
-        )(jnp.arange(text_length))
+        positions = PositionTable(
+            cfg.max_encoder_position_embeddings, cfg.d_model, cfg.init_std, name="embed_text_positions", **kw
+        )(text_length)
         # Text goes through layernorm_embedding here and again on the whole sequence (ref. §3.2).
         text = dropout(layernorm_embedding(text_token_embeds + positions[None]))
         x = jnp.concatenate([scene_embeds, object_embeds, text], axis=1).astype(self.dtype)

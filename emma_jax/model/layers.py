@@ -80,6 +80,25 @@ def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None
     )
 
 
+class PositionTable(nn.Module):
+    """A learned position table read as a contiguous slice, rows [start, start + length).
+
+    A slice (not a gather) keeps the gradient a padded copy instead of a scatter into the
+    whole (positions, D) table.
+    """
+
+    num_positions: int
+    features: int
+    std: float
+    dtype: Dtype
+    param_dtype: Dtype
+
+    @nn.compact
+    def __call__(self, length: int, start: jax.Array | int = 0) -> jax.Array:
+        table = self.param("embedding", normal_init(self.std, (POSITIONS, EMBED)), (self.num_positions, self.features), self.param_dtype)
+        return jax.lax.dynamic_slice_in_dim(table, start, length, axis=0).astype(self.dtype)
+
+
 def gelu(x: jax.Array) -> jax.Array:
     """The exact (erf) GELU of torch.nn.functional.gelu."""
     return jax.nn.gelu(x, approximate=False)
