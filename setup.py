@@ -2,11 +2,13 @@
 
 from setuptools import find_packages, setup
 
+# Upper bounds at the tested minor versions (jax 0.10.2, flax 0.12.8, orbax 0.12.13, grain
+# 0.2.19): these libraries change APIs between minor releases.
 INSTALL_REQUIRES = [
-    "jax>=0.6",
-    "flax>=0.10",
-    "optax>=0.2.4",
-    "orbax-checkpoint>=0.11",
+    "jax>=0.6,<0.11",
+    "flax>=0.10,<0.13",
+    "optax>=0.2.4,<0.3",
+    "orbax-checkpoint>=0.11,<0.13",
     "numpy>=1.26",
     "absl-py>=2.1",
     "ml-collections>=1.0",
@@ -14,7 +16,7 @@ INSTALL_REQUIRES = [
     "tensorflow-datasets>=4.9.8",
     "array-record>=0.7",  # ArrayRecord files written and read by tensorflow-datasets.
     "importlib_resources>=6",  # tensorflow-datasets needs it when TensorFlow is absent.
-    "grain>=0.2.10",  # deterministic, checkpointable iteration over ArrayRecord sources.
+    "grain>=0.2.10,<0.3",  # deterministic, checkpointable iteration over ArrayRecord sources.
     "tokenizers>=0.19",  # the released byte-level BPE vocabulary, encoded exactly.
     "safetensors>=0.4",  # torch-free reading and writing of model.safetensors.
     "tensorboardX>=2.6",  # TensorBoard event files without TensorFlow.
