@@ -45,6 +45,7 @@ def main(argv) -> None:
 
     import jax.numpy as jnp
 
+    from emma_jax import vocabulary
     from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import decoding, evaluate
     from emma_jax.model import Emma
@@ -70,7 +71,10 @@ def main(argv) -> None:
     tokenizer_path = _tokenizer_path(config, run_dir)
     if tokenizer_path:
         tokenizer = load_tokenizer(tokenizer_path, variant=_vocabulary_variant(model_cfg.vocab_size))
-        decode_text = lambda ids: tokenizer.decode(list(ids), skip_special_tokens=False)
+        # The model may predict ids the tokenizer lacks (a small tokenizer beside the full
+        # vocabulary of a preset): they read as <unk>.
+        known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID
+        decode_text = lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
     report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
                                decode_text=decode_text, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)

@@ -79,9 +79,9 @@ def save_checkpoint(directory, preset, step=3, seed=0):
     checkpointer.close()
 
 
-def run_launcher(*args):
-    argv = [sys.executable, SCRIPT, f"--config={TINY_CONFIG}", "--config.data.target_length=6",
-            "--config.data.num_validation_examples=12", *args]
+def run_launcher(*args, source="synthetic"):
+    argv = [sys.executable, SCRIPT, f"--config={TINY_CONFIG}", f"--config.data.source={source}",
+            "--config.data.target_length=6", "--config.data.num_validation_examples=12", *args]
     return subprocess.run(argv, capture_output=True, text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
@@ -97,6 +97,20 @@ def test_launch_eval_writes_metrics_samples_and_tensorboard(tmp_path):
     samples = (tmp_path / "eval" / "validation_step3_samples.txt").read_text()
     assert "prediction:" in samples and "input:" in samples
     assert any(name.endswith(".eval") for name in os.listdir(tmp_path / "tensorboard"))
+
+
+def test_launch_eval_on_generated_instances_decodes_with_the_runs_tokenizer(tmp_path):
+    """The generated source: the seven tasks' validation examples, text through a tokenizer
+    smaller than the model's vocabulary (ids beyond it read as <unk>)."""
+    save_checkpoint(tmp_path, "emma-tiny")
+    result = run_launcher(f"--checkpoint={tmp_path}", "--config.data.target_length=24", source="generated")
+    assert result.returncode == 0, result.stderr[-3000:]
+    written = json.loads((tmp_path / "eval" / "validation_step3.json").read_text())
+    assert written["num_examples"] == sum(written["counts"].values()) > 12
+    assert set(written["counts"]) <= {"mlm", "itm", "captioning", "dense_captioning", "visual_grounding", "vqa", "relation_detection"}
+    assert (tmp_path / "tokenizer" / "sentencepiece.model").exists()
+    samples = (tmp_path / "eval" / "validation_step3_samples.txt").read_text()
+    assert "#" not in samples.split("input:", 1)[1].splitlines()[0]  # inputs shown as text, not ids
 
 
 def test_launch_eval_refuses_a_checkpoint_of_another_vocabulary(tmp_path):

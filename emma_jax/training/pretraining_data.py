@@ -65,14 +65,22 @@ def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[
 
 
 def _generated_tokenizer(split, workdir: str) -> Tokenizer:
-    """A sentencepiece model trained on the generated split's text (deterministic, one thread)."""
+    """A sentencepiece model trained on the generated split's text (deterministic, one thread).
+
+    Every process of a multi-host run trains the same model under its own name and moves it into
+    place atomically, so none reads a half-written file.
+    """
     directory = Path(workdir) / "tokenizer"
     model = directory / "sentencepiece.model"
     if not model.exists():
         directory.mkdir(parents=True, exist_ok=True)
-        text = directory / "generated_text.txt"
+        own = directory / f"generated_{os.getpid()}"
+        text = own.with_suffix(".txt")
         text.write_text("\n".join(_split_text(split)) + "\n")
-        train_sentencepiece(text, directory / "sentencepiece", vocab_size=GENERATED_TOKENIZER_PIECES)
+        trained = train_sentencepiece(text, own, vocab_size=GENERATED_TOKENIZER_PIECES)
+        os.replace(trained, model)
+        for leftover in (text, own.with_suffix(".vocab")):
+            leftover.unlink(missing_ok=True)
         logger.info("trained a %d-piece sentencepiece tokenizer on the generated text: %s", GENERATED_TOKENIZER_PIECES, model)
     return load_tokenizer(model)
 
