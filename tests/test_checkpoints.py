@@ -126,3 +126,16 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_pat
     with pytest.raises(loop.NonFiniteLossError, match=r"not finite at step 5; stopping\. Last good checkpoint: step 4"):
         loop.train(_config(num_steps=8), str(tmp_path))
     assert checkpoints.Checkpointer(tmp_path / "checkpoints").complete_steps() == [2, 4]
+
+
+def test_a_relative_directory_is_taken_from_the_working_directory(tmp_path, monkeypatch):
+    """`--workdir=runs/x` must work: orbax itself refuses relative paths."""
+    monkeypatch.chdir(tmp_path)
+    from emma_jax.training.state import TrainState
+
+    checkpointer = checkpoints.Checkpointer("runs/x/checkpoints", asynchronous=False)
+    state = TrainState(step=jax.numpy.asarray(1), params={"w": np.ones(3, np.float32)}, opt_state={}, rng=np.zeros(2, np.uint32))
+    checkpointer.save(state, {"next_batch": 1}, {"model": {}, "run": {}})
+    assert checkpointer.complete_steps() == [1]
+    assert (tmp_path / "runs" / "x" / "checkpoints" / "1").is_dir()
+    checkpointer.close()

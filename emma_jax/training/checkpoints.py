@@ -40,7 +40,7 @@ class Checkpointer:
     """A CheckpointManager over `directory` for TrainStates with their data position and config."""
 
     def __init__(self, directory: str | os.PathLike, *, keep: int = 3, asynchronous: bool = True):
-        self.directory = os.fspath(directory)
+        self.directory = os.path.abspath(directory)  # orbax refuses relative paths
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=asynchronous)
         handlers = {
             "params": ocp.PyTreeCheckpointHandler(),
