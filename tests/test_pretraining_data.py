@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from emma_jax.training import loop
+from emma_jax.training import checkpoints, loop
 from emma_jax.training.run_config import default_config
 
 STEPS = 4
@@ -28,6 +28,8 @@ def test_generated_source_trains_and_resumes_on_the_same_sequence(tmp_path):
     assert (tmp_path / "straight" / "tokenizer" / "sentencepiece.model").exists()
     metrics = [line for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines() if "val/loss" in line]
     assert metrics, "validation loss was not written"
+    params, model_config = checkpoints.load_params(tmp_path / "straight")  # a workdir is enough
+    assert params["word_embeddings"]["embedding"].shape[0] == model_config.vocab_size
 
 
 def test_tfds_source_needs_a_directory_and_a_tokenizer(tmp_path):

@@ -157,9 +157,12 @@ def unstack_layers(params: dict[str, Any]) -> dict[str, Any]:
 def load_params(checkpoint_dir: str | os.PathLike, step: int | None = None) -> tuple[dict[str, Any], EmmaConfig]:
     """Parameters (numpy, unscanned layout, exactly `vocab_size` rows) and model config of a run.
 
-    The latest complete step unless `step` is given. This is what evaluation, conversion and
-    fine-tuning read; vocabulary padding never leaves through it.
+    `checkpoint_dir` is the checkpoints folder or the run's workdir holding it. The latest
+    complete step unless `step` is given. This is what evaluation, conversion and fine-tuning
+    read; vocabulary padding never leaves through it.
     """
+    if os.path.isdir(os.path.join(checkpoint_dir, "checkpoints")):
+        checkpoint_dir = os.path.join(checkpoint_dir, "checkpoints")
     if not os.path.isdir(checkpoint_dir):
         raise FileNotFoundError(f"no complete checkpoint in {checkpoint_dir}: not a directory")
     checkpointer = Checkpointer(checkpoint_dir, asynchronous=False)
