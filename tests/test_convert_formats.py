@@ -1,6 +1,5 @@
 """The original's files: HF folder, Lightning .ckpt per policy, config folders, safe loading, atomicity."""
 
-import json
 import subprocess
 import sys
 import types

@@ -1,6 +1,5 @@
 """The loop on the real pretraining path: generated instances, the seven tasks, the sampler."""
 
-import numpy as np
 import pytest
 
 from emma_jax.training import checkpoints, loop
