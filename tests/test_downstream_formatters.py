@@ -418,3 +418,16 @@ def test_single_frame_tasks_have_temporal_ids_too(tokenizer):
     assert set(ex.encoded.target_temporal_ids.tolist()) == {1}
     batch = collate([ex.encoded], BatchShape(1, 1, 2, 40, 12))
     assert batch["attention_mask"].shape == (1, 43, 43) and batch["decoder_encoder_attention_mask"].shape == (1, 12, 43)
+
+
+def test_object_names_load_from_the_originals_arena_definitions(tmp_path):
+    path = tmp_path / "arena_definitions.json"
+    path.write_text(
+        '{"asset_to_label": {"Desk_01": "Table", "Apple": "Apple"},'
+        ' "special_asset_to_readable_name": {"Desk_01": "desk"},'
+        ' "label_to_idx": {"Table": 7, "Apple": 3}}'
+    )
+    names = simbot.ObjectNames.from_arena_definitions(path)
+    assert names.label("Desk_01_10000") == "Table" and names.readable("Desk_01_10000") == "desk"
+    assert names.readable("Apple_2") == "Apple" and names.class_index("Apple_2") == 3
+    assert names.class_index("Unknown_1") is None

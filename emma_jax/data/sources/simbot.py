@@ -123,12 +123,6 @@ class SimBotInstance:
     def mission_type(self) -> str | None:
         return mission_type(self.mission_id)
 
-    @property
-    def paraphrasable(self) -> bool:
-        """The original's flag for augmentable instances: one synthetic action not on a room."""
-        first = self.actions[0]
-        return len(self.actions) == 1 and self.synthetic and first.room is None
-
 
 def mission_type(mission_id: str) -> str | None:
     """The mission type named in a mission id, e.g. `Pickup_and_Deliver`; None if unknown."""
