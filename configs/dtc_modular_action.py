@@ -6,6 +6,11 @@ weight decay 0.01, 1K warm-up, label smoothing 0.1). `get_config("original")`: t
 `simbot_downstream.yaml` (lr 1e-4, 1% warm-up, label smoothing 0.1, batch 32, 5 beams, 25
 generated tokens, 128 text tokens, 15 frames, action-type weighted sampling at T = 1.3; it
 trains 20 epochs, here the paper's step count). Start from `downstream.init_checkpoint`.
+
+Run: `python launch/pretrain.py --config=configs/dtc_modular_action.py --workdir=DIR
+--config.downstream.train_db=TRAIN.db --config.downstream.valid_db=VALID.db
+--config.downstream.features_dir=FEATURES --config.downstream.arena_definitions=arena_definitions.json
+--config.data.tokenizer=TOKENIZER --config.downstream.init_checkpoint=PRETRAINED`.
 """
 
 import ml_collections
@@ -21,7 +26,7 @@ def get_config(recipe: str = "paper") -> ml_collections.ConfigDict:
         raise ValueError(f"unknown recipe {recipe!r}; expected one of {RECIPES}")
     c = default_config()
     c.model.preset = "emma-base-action"
-    c.data.num_frames, c.data.num_objects, c.data.text_length, c.data.target_length = 15, 15 * 36, 128, 128
+    c.data.source = "simbot"  # with downstream.train_db/valid_db/features_dir/arena_definitions, data.tokenizer
     c.train.num_steps, c.train.batch_size, c.train.label_smoothing = 10_000, 256, 0.1
     c.optimizer.peak_learning_rate, c.optimizer.warmup_steps, c.optimizer.weight_decay = 1e-4, 1_000, 0.01
     c.optimizer.freeze_pad_row = False

@@ -6,6 +6,11 @@ weight decay 0.01, 1K warm-up, label smoothing 0.1). `get_config("original")`: t
 5 beams, 80 generated tokens, 128 text tokens, 15 frames, shuffled objects, weighted sampling
 at T = 1.3; 80 epochs of 2048 batches = 10240 optimizer steps). Start from
 `downstream.init_checkpoint`.
+
+Run: `python launch/pretrain.py --config=configs/dtc_unified.py --workdir=DIR
+--config.downstream.train_db=TRAIN.db --config.downstream.valid_db=VALID.db
+--config.downstream.features_dir=FEATURES --config.downstream.arena_definitions=arena_definitions.json
+--config.data.tokenizer=TOKENIZER --config.downstream.init_checkpoint=PRETRAINED`.
 """
 
 import ml_collections
@@ -21,7 +26,7 @@ def get_config(recipe: str = "paper") -> ml_collections.ConfigDict:
         raise ValueError(f"unknown recipe {recipe!r}; expected one of {RECIPES}")
     c = default_config()
     c.model.preset = "emma-base-combined"
-    c.data.num_frames, c.data.num_objects, c.data.text_length, c.data.target_length = 15, 15 * 36, 128, 128
+    c.data.source = "simbot"  # with downstream.train_db/valid_db/features_dir/arena_definitions, data.tokenizer
     c.train.num_steps, c.train.batch_size, c.train.label_smoothing = 10_000, 256, 0.1
     c.optimizer.peak_learning_rate, c.optimizer.warmup_steps, c.optimizer.weight_decay = 1e-4, 1_000, 0.01
     c.optimizer.freeze_pad_row = False

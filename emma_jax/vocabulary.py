@@ -102,3 +102,11 @@ def variant(name: str) -> VocabularyVariant:
         return VARIANTS[name]
     except KeyError:
         raise ValueError(f"unknown vocabulary variant {name!r}; expected one of {sorted(VARIANTS)}") from None
+
+
+def variant_for_size(vocab_size: int) -> str:
+    """The name of the variant with `vocab_size` ids (10252 base, 10253 action, ...)."""
+    for name, v in VARIANTS.items():
+        if v.vocab_size == vocab_size:
+            return name
+    raise ValueError(f"no vocabulary variant has {vocab_size} ids; the variants have {[v.vocab_size for v in VARIANTS.values()]}")

@@ -70,7 +70,7 @@ def main(argv) -> None:
     decode_text = evaluate.ids_to_text
     tokenizer_path = _tokenizer_path(config, run_dir)
     if tokenizer_path:
-        tokenizer = load_tokenizer(tokenizer_path, variant=_vocabulary_variant(model_cfg.vocab_size))
+        tokenizer = load_tokenizer(tokenizer_path, variant=vocabulary.variant_for_size(model_cfg.vocab_size))
         # The model may predict ids the tokenizer lacks (a small tokenizer beside the full
         # vocabulary of a preset): they read as <unk>.
         known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID
@@ -119,15 +119,6 @@ def _latest_step(checkpoints, checkpoint_dir: str) -> int:
         return checkpointer.complete_steps()[-1]
     finally:
         checkpointer.close()
-
-
-def _vocabulary_variant(vocab_size: int) -> str:
-    from emma_jax import vocabulary
-
-    for name, variant in vocabulary.VARIANTS.items():
-        if variant.vocab_size == vocab_size:
-            return name
-    raise ValueError(f"no vocabulary variant has {vocab_size} tokens")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from emma_jax.data.batch import TASK_NAMES, BatchShape, collate, synthetic_examp
 from emma_jax.model import Emma, init_variables
 from emma_jax.training import checkpoints, parallel
 from emma_jax.training.losses import LossTerms
+from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
 from emma_jax.training.optimizer import Optimizer, make_optimizer
 from emma_jax.training.pretraining_data import pretraining_datasets
 from emma_jax.training.run_config import model_config, optimizer_config, validate
@@ -80,9 +81,12 @@ def make_datasets(
 ) -> tuple[Iterator[Batch], list[Batch]]:
     """The training stream (with `state()` / `restore()`) and the validation batches of a run."""
     d = config.data
+    if d.source != "synthetic" and workdir is None:
+        raise ValueError(f"data.source {d.source!r} needs the run's workdir")
+    if d.source in DOWNSTREAM_SOURCES:
+        rows = parallel.process_rows(config.train.batch_size)
+        return downstream_datasets(config, model_cfg, workdir, rows, jax.process_index(), jax.process_count())
     if d.source != "synthetic":
-        if workdir is None:
-            raise ValueError(f"data.source {d.source!r} needs the run's workdir")
         return pretraining_datasets(config, workdir, jax.process_index(), jax.process_count())
     shape = BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
     kw = dict(
@@ -354,8 +358,12 @@ def train(
     init_checkpoint: str | None = None,
     on_step: Callable[[int], None] | None = None,
 ) -> TrainResult:
-    """Train (or resume from the workdir's checkpoints) to `train.num_steps`."""
+    """Train (or resume from the workdir's checkpoints) to `train.num_steps`.
+
+    A fresh run starts from `init_checkpoint`, else `downstream.init_checkpoint`, else random.
+    """
     setup = build(config)
+    init_checkpoint = init_checkpoint or config.downstream.init_checkpoint or None
     t = config.train
     train_data, val_batches = make_datasets(config, setup.model_config, workdir)
     checkpointer = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=t.keep_checkpoints)

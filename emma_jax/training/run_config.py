@@ -18,7 +18,7 @@ from emma_jax.training.optimizer import DECAY_MASKS, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
 
 PARALLEL_MODES = ("jit", "pmap")
-DATA_SOURCES = ("synthetic", "generated", "tfds")
+DATA_SOURCES = ("synthetic", "generated", "tfds", "simbot", "generated_simbot")
 MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
 
@@ -37,7 +37,9 @@ def default_config() -> ml_collections.ConfigDict:
     )
     c.data = dict(
         # "synthetic": a fixed pool of random token examples (tests); "generated": instances made
-        # from the seed, through the seven pretraining tasks; "tfds": a dataset under `dir`.
+        # from the seed, through the seven pretraining tasks; "tfds": a dataset under `dir`;
+        # "simbot": the DTC tasks on the `downstream` databases and features; "generated_simbot":
+        # DTC instructions made from the seed (emma_jax.training.downstream_data).
         source="synthetic",
         num_examples=64,  # synthetic examples / generated instances for training
         num_validation_examples=16,

@@ -59,19 +59,14 @@ def decode_row_data(data: bytes, *, item: str) -> dict[str, Any]:
     return value
 
 
-def read_feature_file(path: Path, *, item: str) -> Frame:
-    """One VinVL feature dict (`.pt`) -> a validated `Frame` with normalised boxes."""
-    if not path.is_file():
-        raise MissingFeaturesError(f"{item}: feature file {path} does not exist")
-    try:
-        features = load_torch_file(path)
-    except TorchFileError as error:
-        raise InvalidInstanceError(f"{item}: {error}") from None
+def frame_from_features(features: Any, *, item: str) -> Frame:
+    """One VinVL feature dict (`bbox_features`, `bbox_coords`, `cnn_features`, `width`, `height`,
+    optionally `bbox_probas`) -> a validated `Frame` with normalised boxes; `item` names it in errors."""
     missing = [k for k in _FEATURE_KEYS if not isinstance(features, Mapping) or k not in features]
     if missing:
-        raise InvalidInstanceError(f"{item}: feature file {path} lacks {missing}")
+        raise InvalidInstanceError(f"{item}: the feature dict lacks {missing}")
     width, height = int(features["width"]), int(features["height"])
-    check_image_size(width, height, item=f"{item} ({path})")
+    check_image_size(width, height, item=item)
     probas = features.get("bbox_probas")
     region_features = np.asarray(features["bbox_features"], np.float32)
     frame = Frame(
@@ -86,8 +81,23 @@ def read_feature_file(path: Path, *, item: str) -> Frame:
         width=width,
         height=height,
     )
-    validate_frame(frame, item=f"{item} ({path})")
+    validate_frame(frame, item=item)
     return frame
+
+
+def load_feature_file(path: Path, *, item: str) -> Any:
+    """The unpickled contents of a `.pt` feature file; a missing or unreadable file names `item`."""
+    if not path.is_file():
+        raise MissingFeaturesError(f"{item}: feature file {path} does not exist")
+    try:
+        return load_torch_file(path)
+    except TorchFileError as error:
+        raise InvalidInstanceError(f"{item}: {error}") from None
+
+
+def read_feature_file(path: Path, *, item: str) -> Frame:
+    """One image's VinVL feature file (`.pt`) -> a validated `Frame` with normalised boxes."""
+    return frame_from_features(load_feature_file(path, item=item), item=f"{item} ({path})")
 
 
 def _annotation_size(datasets: Mapping[str, Any], path_key: str, frame: Frame) -> tuple[float, float]:

@@ -23,6 +23,9 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from emma_jax.data.instances import Frame, InvalidInstanceError
+from emma_jax.data.sources.instance_db import frame_from_features, load_feature_file
+
 ARENA_IMAGE_SIZE = 300  # width = height of every arena frame (arena_definitions.json)
 XZ_MAGIC = b"\xfd7zXZ\x00"
 
@@ -134,6 +137,26 @@ def mission_type(mission_id: str) -> str | None:
 def feature_paths(instance: SimBotInstance, features_dir: Path) -> list[Path]:
     """The original's feature file of each action: `{mission_id}_action{id}.pt`."""
     return [Path(features_dir) / f"{instance.mission_id}_action{a.id}.pt" for a in instance.actions]
+
+
+def read_action_frames(path: Path, *, item: str, expected: int | None = None) -> list[Frame]:
+    """The frames of one action's feature file: `{"frames": [{"image", "features": {...}}, ...]}`,
+    one entry per colour image (the original reads `["frames"][i]["features"]`).
+
+    `expected`: the action's number of colour images; a file with another count is refused.
+    Errors name `item` and the file.
+    """
+    content = load_feature_file(Path(path), item=item)
+    frames = content.get("frames") if isinstance(content, Mapping) else None
+    if not isinstance(frames, (list, tuple)) or not frames:
+        raise InvalidInstanceError(f"{item}: {path} has no 'frames' list (a SimBot action feature file)")
+    if expected is not None and len(frames) != expected:
+        raise InvalidInstanceError(f"{item}: {path} has {len(frames)} frames, the action has {expected} colour images")
+    return [
+        frame_from_features(f.get("features") if isinstance(f, Mapping) else None, item=f"{item} ({path} frame {k})")
+        for k, f in enumerate(frames)
+    ]
+
 
 
 # --- object names ---------------------------------------------------------------------------
@@ -335,5 +358,6 @@ __all__ = [
     "mission_type",
     "object_box",
     "parse_instance",
+    "read_action_frames",
     "read_instances",
 ]

@@ -37,6 +37,7 @@ from emma_jax.data.sources.simbot import (
 IOU_THRESHOLD = 0.5  # a region matches an object box when IoU > 0.5 (strictly)
 MAX_TEXT_TOKENS = 64  # the API tokenizer's model_max_length (reference §4)
 EMPTY_INVENTORY = "empty"
+NEGATIVE_TRIES = 64  # draws from the negative pool before an example stays positive
 ACTION_PROMPT = "Act according to the instruction: {instruction}"
 GROUNDING_PROMPT = "Find the object: {caption}"
 ROUTING_PROMPT = "Predict the system act: {instruction}"
@@ -162,10 +163,19 @@ def shuffle_regions(frame: Frame, rng: np.random.Generator) -> Frame:
     )
 
 
-def sample_negative_frame(pool: Sequence[Frame], class_index: int, rng: np.random.Generator) -> Frame | None:
-    """A frame of `pool` with no region of class `class_index`, or None when every frame has one."""
-    candidates = [f for f in pool if class_index not in set(np.asarray(f.region_classes).tolist())]
-    return candidates[int(rng.integers(len(candidates)))] if candidates else None
+def sample_negative_frame(
+    pool: Sequence[Frame], class_index: int, rng: np.random.Generator, tries: int = NEGATIVE_TRIES
+) -> Frame | None:
+    """A frame of `pool` with no region of class `class_index`, or None after `tries` draws.
+
+    Uniform draws until one lacks the class: uniform over such frames, and only the frames drawn
+    are read, so `pool` may load its frames lazily (a split's feature files).
+    """
+    for _ in range(tries if len(pool) else 0):
+        frame = pool[int(rng.integers(len(pool)))]
+        if class_index not in set(np.asarray(frame.region_classes).tolist()):
+            return frame
+    return None
 
 
 def visual_arrays(frames: Sequence[Frame], *, instance_id: str) -> dict[str, np.ndarray]:
@@ -410,6 +420,7 @@ def format_visual_grounding(
     negative_proba: float = 0.5,
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
+    max_target_tokens: int | None = None,
 ) -> DownstreamExample:
     """The VG example of an instruction's last action on its target frame (Search: frame 0).
 
@@ -437,7 +448,7 @@ def format_visual_grounding(
     encoded = _encoded(
         visual_arrays([frame], instance_id=iid),
         tokenizer.encode(source, max_length=max_text_tokens),
-        tokenizer.encode(target, max_length=max_text_tokens),
+        tokenizer.encode(target, max_length=max_target_tokens or max_text_tokens),
         GROUNDING_TASK,
         temporal=temporal,
         separator_id=tokenizer.token_to_id("."),
@@ -502,13 +513,15 @@ def format_contextual_routing(
     negative_proba: float = 0.5,
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
+    max_target_tokens: int | None = None,
 ) -> DownstreamExample:
     """The CR example of an instruction on one frame of its first action.
 
     `frames` are the first action's colour images; the example sees its target frame, or frame 0
     for a `<no_match>` label. With probability `negative_proba` (needs `rng`) an
     `<act><one_match> X` object interaction becomes `<act><no_match> X` on a frame of
-    `negative_pool` with no region of X's class.
+    `negative_pool` with no region of X's class. The target is cut at `max_target_tokens`
+    (default `max_text_tokens`, the original's one tokenizer limit).
     """
     iid = instance.instance_id
     first = instance.actions[0]
@@ -525,7 +538,7 @@ def format_contextual_routing(
     encoded = _encoded(
         visual_arrays([frame], instance_id=iid),
         tokenizer.encode(source, max_length=max_text_tokens),
-        tokenizer.encode(target, max_length=max_text_tokens),
+        tokenizer.encode(target, max_length=max_target_tokens or max_text_tokens),
         ROUTING_TASK,
         temporal=temporal,
         separator_id=tokenizer.token_to_id("."),
@@ -662,7 +675,8 @@ def downstream_settings(**overrides) -> dict:
     tasks: which formatters feed the run; *_db: SimBot instruction databases; features_dir:
     the `{mission_id}_action{id}.pt` files; arena_definitions: the object-name tables;
     weight_temperature: the weighted sampler's T (reference §5: groups are AE last-action
-    types and CR intents); init_checkpoint: pretrained or converted parameters, the vocabulary
+    types and CR intents); max_frames: AE sees the frames of the last max_frames actions;
+    init_checkpoint: pretrained or converted parameters, the vocabulary
     resized to the preset's variant.
     """
     settings = dict(
@@ -673,6 +687,7 @@ def downstream_settings(**overrides) -> dict:
         arena_definitions="",
         init_checkpoint="",
         max_frames=15,
+        bucket_frames=(1, 2, 4, 8),  # batch shapes by frame count (max_frames is always one)
         max_text_tokens=MAX_TEXT_TOKENS,
         max_target_tokens=MAX_TEXT_TOKENS,
         shuffle_objects=False,

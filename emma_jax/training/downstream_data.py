@@ -1,0 +1,124 @@
+"""The training loop's fine-tuning input: the DTC tasks over SimBot instructions (`data.source`).
+
+- "simbot": the original's instruction databases (`downstream.train_db`, `downstream.valid_db`)
+  with the `{mission_id}_action{id}.pt` frame features under `downstream.features_dir`, object
+  names from `downstream.arena_definitions`, and the tokenizer at `data.tokenizer`. Instructions
+  with an absent feature file are left out and counted.
+- "generated_simbot": instructions in the original's schema generated from `data.seed`
+  (`synthetic_simbot_example`), frames in memory, and a sentencepiece tokenizer trained on their
+  text into `<workdir>/tokenizer` unless `data.tokenizer` names one.
+The tokenizer gets the model's vocabulary variant; batch shapes come from the `downstream`
+settings (text and target caps, `bucket_frames` up to `max_frames`, `data.objects_per_frame`).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from pathlib import Path
+
+import ml_collections
+
+from emma_jax import vocabulary
+from emma_jax.configs import EmmaConfig
+from emma_jax.data import downstream_pipeline as dp
+from emma_jax.data.sources.simbot import ObjectNames, parse_instance, read_instances
+from emma_jax.data.tasks import downstream as ds
+from emma_jax.data.tokenizer import Tokenizer, load_tokenizer
+from emma_jax.training.pretraining_data import workdir_tokenizer
+
+logger = logging.getLogger(__name__)
+DOWNSTREAM_SOURCES = ("simbot", "generated_simbot")
+
+
+class _TextOnly:
+    """A stand-in tokenizer that encodes nothing: formatting with it yields just the strings."""
+
+    def encode(self, text: str, *, add_special_tokens: bool = True, max_length: int | None = None) -> list[int]:
+        return []
+
+    def token_to_id(self, token: str) -> int:
+        return 0
+
+
+def _generated_split(count: int, seed: int) -> dp.DownstreamSplit:
+    rows = [ds.synthetic_simbot_example(i, seed=seed) for i in range(count)]
+    instances = [parse_instance(row, f"generated{seed}:{i}") for i, (row, _) in enumerate(rows)]
+    return dp.memory_split(instances, [frames for _, frames in rows], ds.synthetic_names())
+
+
+def _file_split(db: str, features_dir: str, names: ObjectNames, role: str) -> dp.DownstreamSplit:
+    if not db or not features_dir:
+        raise ValueError(f"data.source='simbot' needs downstream.{role}_db and downstream.features_dir")
+    instances = read_instances(db)
+    missing = set(dp.missing_feature_files(instances, Path(features_dir)))
+    if missing:
+        logger.warning("%s: %d of %d instructions lack a feature file under %s and are left out",
+                       db, len(missing), len(instances), features_dir)  # fmt: skip
+    kept = [x for i, x in enumerate(instances) if i not in missing]
+    if not kept:
+        raise ValueError(f"{db}: no instruction has its feature files under {features_dir}")
+    return dp.file_split(kept, Path(features_dir), names)
+
+
+def _splits(config: ml_collections.ConfigDict) -> tuple[dp.DownstreamSplit, dp.DownstreamSplit]:
+    d, s = config.data, config.downstream
+    if d.source == "generated_simbot":
+        return _generated_split(d.num_examples, d.seed), _generated_split(d.num_validation_examples, d.seed + 1)
+    names = ObjectNames.from_arena_definitions(s.arena_definitions) if s.arena_definitions else ObjectNames()
+    return _file_split(s.train_db, s.features_dir, names, "train"), _file_split(s.valid_db, s.features_dir, names, "valid")
+
+
+def _tokenizer(config, split, items, variant: str, workdir: str) -> Tokenizer:
+    if config.data.tokenizer:
+        return load_tokenizer(config.data.tokenizer, variant)
+    if config.data.source != "generated_simbot":
+        raise ValueError("data.tokenizer must name a tokenizer (the released BPE folder or a sentencepiece .model)")
+    settings = dp.FormatSettings()
+    examples = [dp.format_item(split, item, _TextOnly(), settings, None) for item in items]
+    return workdir_tokenizer([t for e in examples for t in (e.source_text, e.target_text)], workdir, variant)
+
+
+def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
+    s = config.downstream
+    return dp.FormatSettings(
+        max_text_tokens=s.max_text_tokens,
+        max_target_tokens=s.max_target_tokens,
+        shuffle_objects=s.shuffle_objects,
+        negative_proba=s.negative_proba,
+        temporal_masks=s.temporal_masks,
+    )
+
+
+def downstream_datasets(
+    config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str, rows: slice, process_index: int, process_count: int
+) -> tuple[dp.DownstreamBatches, list[dict]]:
+    """The training stream (this process's `rows` of each global batch) and the validation batches."""
+    s, batch_size = config.downstream, config.train.batch_size
+    train_split, valid_split = _splits(config)
+    train_items = dp.split_items(train_split.instances, train_split.names, s.tasks, s.max_frames)
+    valid_items = dp.split_items(valid_split.instances, valid_split.names, s.tasks, s.max_frames)
+    variant = vocabulary.variant_for_size(model_config.vocab_size)
+    tokenizer = _tokenizer(config, train_split, train_items, variant, workdir)
+    settings = format_settings(config)
+
+    def buckets(size: int):
+        return dp.frame_buckets(s.bucket_frames, s.max_frames, size, objects_per_frame=config.data.objects_per_frame,
+                                text_length=s.max_text_tokens, target_length=s.max_target_tokens)  # fmt: skip
+
+    weights = dp.sampling_weights(train_items, s.weight_temperature) if s.weighted_sampling else None
+    train = dp.DownstreamBatches(
+        train_split, train_items, tokenizer, settings, buckets(batch_size),
+        global_batch_size=batch_size, rows=rows, weights=weights, seed=config.data.seed,
+    )  # fmt: skip
+    validation = [
+        batch
+        for batch, _ in dp.ordered_batches(valid_split, valid_items, tokenizer, settings, buckets(batch_size // process_count),
+                                           process_index=process_index, process_count=process_count)  # fmt: skip
+    ]
+    logger.info(
+        "downstream data (%s, %s vocabulary): %d training examples %s, %d validation examples in %d batches",
+        config.data.source, variant, len(train_items), dict(collections.Counter(i.group for i in train_items)),
+        len(valid_items), len(validation),
+    )  # fmt: skip
+    return train, validation
