@@ -6,6 +6,12 @@ DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step 
 workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
 the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
 (a tokenizer path for `load_tokenizer`; default: the run's); without one, ids are shown as `#id`.
+
+A DTC run (`data.source` simbot or generated_simbot) is scored on its validation instructions
+with emma_jax.evaluation.downstream: CR accuracy and macro F1 (first tokens forced), AE exact
+match per action and per instruction (prompted with the gold past actions), VG accuracy, and
+each per mission type; beams default to `downstream.num_beams`, the decoder length to
+`downstream.max_target_tokens` + 1, the tokenizer to the run's.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ def main(argv) -> None:
     from emma_jax.evaluation import decoding, evaluate
     from emma_jax.model import Emma
     from emma_jax.training import checkpoints
+    from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
     from emma_jax.training.run_config import model_config
 
     config = _CONFIG.value
@@ -61,25 +68,62 @@ def main(argv) -> None:
     model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
     decoding.check_params(params, model)
 
-    batches = _validation_batches(config, model_cfg, run_dir)
-    max_length = _MAX_LENGTH.value or config.data.target_length + 1
-    decoding_config = decoding.DecodingConfig(
-        max_length=max_length, min_length=_MIN_LENGTH.value, num_beams=_NUM_BEAMS.value,
-        length_penalty=_LENGTH_PENALTY.value,
-    )
-    decode_text = evaluate.ids_to_text
-    tokenizer_path = _tokenizer_path(config, run_dir)
-    if tokenizer_path:
-        tokenizer = load_tokenizer(tokenizer_path, variant=vocabulary.variant_for_size(model_cfg.vocab_size))
-        # The model may predict ids the tokenizer lacks (a small tokenizer beside the full
-        # vocabulary of a preset): they read as <unk>.
-        known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID
-        decode_text = lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
-    report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
-                               decode_text=decode_text, samples_per_task=_SAMPLES.value)
+    if config.data.source in DOWNSTREAM_SOURCES:
+        report, decoding_config = _downstream_report(config, model, params, run_dir, step)
+    else:
+        decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
+        tokenizer_path = _tokenizer_path(config, run_dir)
+        decode_text = evaluate.ids_to_text
+        if tokenizer_path:
+            decode_text = _text_decoder(load_tokenizer(tokenizer_path, variant=vocabulary.variant_for_size(model_cfg.vocab_size)))
+        report = evaluate.evaluate(model, params, _validation_batches(config, model_cfg, run_dir), decoding_config,
+                                   split=_SPLIT.value, step=step, decode_text=decode_text, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
     logging.info("evaluated %d examples of %r at step %d with %s; wrote %s", report.num_examples, _SPLIT.value,
                  step, dataclasses.asdict(decoding_config), paths)
+
+
+def _decoding_config(default_max_length: int, default_beams: int):
+    from emma_jax.evaluation import decoding
+
+    return decoding.DecodingConfig(
+        max_length=_MAX_LENGTH.value or default_max_length, min_length=_MIN_LENGTH.value,
+        num_beams=_NUM_BEAMS.value if flags.FLAGS["num_beams"].present else default_beams,
+        length_penalty=_LENGTH_PENALTY.value,
+    )  # fmt: skip
+
+
+def _text_decoder(tokenizer):
+    """Ids -> text, special tokens kept; ids the tokenizer lacks (a small tokenizer beside the full
+    vocabulary of a preset) read as <unk>."""
+    from emma_jax import vocabulary
+
+    known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID
+    return lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
+
+
+def _downstream_report(config, model, params, run_dir: str, step: int):
+    """CR / AE / VG scores on the run's validation instructions: CR with its forced first tokens,
+    AE prompted with the gold past actions (emma_jax.evaluation.downstream)."""
+    from emma_jax.evaluation import decoding
+    from emma_jax.evaluation import downstream as ev
+    from emma_jax.training.downstream_data import validation_examples
+
+    examples, tokenizer, collate_chunk = validation_examples(config, model.config, run_dir)
+    decoding_config = _decoding_config(config.downstream.max_target_tokens + 1, config.downstream.num_beams)
+    first_tokens = decoding.contextual_routing_first_tokens(token_id=tokenizer.token_to_id)
+    predictions = ev.predict(
+        examples,
+        collate_chunk,
+        lambda batch, prefix, allowed: decoding.generate(
+            model, params, batch, decoding_config, decoder_prefix=prefix, allowed_tokens=allowed
+        ).tokens,
+        _text_decoder(tokenizer),
+        routing_allowed=decoding.allowed_token_mask(model.config.vocab_size, first_tokens),
+        batch_size=config.train.batch_size,
+    )
+    report = ev.eval_report(predictions, examples, split=_SPLIT.value, step=step, samples_per_task=_SAMPLES.value)
+    return report, decoding_config
 
 
 def _batch_shape(config):

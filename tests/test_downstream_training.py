@@ -3,26 +3,31 @@ same batches, and the recipes' `simbot` source on the original's databases."""
 
 from __future__ import annotations
 
+import collections
 import importlib.util
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from emma_jax.data import downstream_pipeline as dp
 from emma_jax.data.batch import FILLER_TASK_ID, task_id
 from emma_jax.data.sources.simbot import read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.training import checkpoints, loop
-from emma_jax.training.downstream_data import downstream_datasets
+from emma_jax.training.downstream_data import generated_split, downstream_datasets
 from emma_jax.training.run_config import default_config, model_config
 
-from test_downstream_pipeline import DB_DIR, write_features
+from test_downstream_pipeline import ALL_TASKS, DB_DIR, write_features
 
 STEPS = 4
 TINY = {"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128], "d_model": 32,
         "encoder_ffn_dim": 64, "decoder_ffn_dim": 64, "encoder_attention_heads": 2, "decoder_attention_heads": 2}  # fmt: skip
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
 
 
 def finetune_config(num_steps: int, init_checkpoint: str, eval_every: int = 0):
@@ -57,6 +62,29 @@ def test_finetune_starts_from_the_configured_checkpoint_and_resumes_on_the_same_
     np.testing.assert_array_equal(after["decoder"]["layers_0"]["fc1"]["kernel"], before["decoder"]["layers_0"]["fc1"]["kernel"])
     validation = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
     assert any(f"val/loss/{ds.ROUTING_TASK}" in m and f"val/loss/{ds.ACTION_TASK}" in m for m in validation)
+    check_eval_launcher(tmp_path / "straight", init)
+
+
+def check_eval_launcher(workdir: Path, init: str) -> None:
+    """`launch/eval.py` on the fine-tuned run scores every validation item, per mission type too."""
+    config = workdir.parent / "finetune_config.py"
+    config.write_text(
+        f"import sys\nsys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        f"from test_downstream_training import finetune_config\n\n"
+        f"def get_config():\n    return finetune_config({STEPS}, {init!r})\n"
+    )
+    result = subprocess.run([sys.executable, "launch/eval.py", f"--config={config}", f"--checkpoint={workdir}", "--num_beams=1"],
+                            cwd=REPO, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((workdir / "eval" / f"validation_step{STEPS}.json").read_text())
+    split = generated_split(6, seed=1)
+    items = dp.split_items(split.instances, split.names, ALL_TASKS, max_frames=2)
+    assert report["counts"] == dict(collections.Counter(i.task for i in items))
+    assert {"accuracy", "macro_f1"} <= set(report["metrics"][ds.ROUTING_TASK])
+    assert {"action_exact_match", "instruction_exact_match"} <= set(report["metrics"][ds.ACTION_TASK])
+    assert any(key.startswith(f"{ds.GROUNDING_TASK}/") for key in report["metrics"])  # per mission type
+    samples = (workdir / "eval" / f"validation_step{STEPS}_samples.txt").read_text()
+    assert "input:      act according to the instruction: inventory: empty. <<commander>>" in samples
 
 
 def load_recipe(name: str, *args):

@@ -123,7 +123,7 @@ def test_sigkill_and_resume_reproduce_the_straight_run_bitwise(config_file, tmp_
 
 
 def test_config_files_validate_and_the_paper_recipe_is_the_papers():
-    for name in ("tiny", "pretrain_base"):
+    for name in ("tiny", "pretrain_base", "dtc_tiny"):
         config = _load_config(REPO / "configs" / f"{name}.py")
         validate(config)
         if name == "pretrain_base":

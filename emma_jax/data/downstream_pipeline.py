@@ -191,7 +191,8 @@ def frame_buckets(bucket_frames: Sequence[int], max_frames: int, batch_size: int
     return tuple(BatchShape(batch_size, f, f * objects_per_frame, text_length, target_length) for f in counts)
 
 
-def _collated(examples: Sequence[ds.DownstreamExample], shape: BatchShape) -> Batch:
+def collated(examples: Sequence[ds.DownstreamExample], shape: BatchShape) -> Batch:
+    """`examples` padded into `shape`, labels of the past actions ignored."""
     batch = collate([e.encoded for e in examples], shape)
     return ds.mask_past_action_labels(batch, [e.label_start for e in examples])
 
@@ -246,7 +247,7 @@ class DownstreamBatches:
             for slot in local
         ]  # fmt: skip
         self.drawn.update(self.items[drawn[slot]].group for slot in local)
-        return _collated(examples, dataclasses.replace(shape, batch_size=len(local)))
+        return collated(examples, dataclasses.replace(shape, batch_size=len(local)))
 
     def __iter__(self) -> Iterator[Batch]:
         return self
@@ -292,7 +293,7 @@ def ordered_batches(
         mine = parts[process_index]
         examples = [format_item(split, items[i], tokenizer, settings, None) for i in mine]
         if examples:
-            yield _collated(examples, shape), examples
+            yield collated(examples, shape), examples
         else:
             template = format_item(split, items[next(i for part in parts for i in part)], tokenizer, settings, None)
             yield filler_batch(template.encoded, shape), []

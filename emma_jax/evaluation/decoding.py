@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -79,13 +79,17 @@ def allowed_token_mask(vocab_size: int, allowed_per_step: Sequence[Sequence[int]
     return mask
 
 
-def contextual_routing_first_tokens(variant: str = "cr") -> list[list[int]]:
-    """`<s>`, then `<act>`/`<search>`, then a match token: the CR policy's forced opening."""
-    vocab = vocabulary.variant(variant)
+def contextual_routing_first_tokens(variant: str = "cr", token_id: Callable[[str], int] | None = None) -> list[list[int]]:
+    """`<s>`, then `<act>`/`<search>`, then a match token: the CR policy's forced opening.
+
+    Ids are the variant's (`vocabulary`), or `token_id`'s (a tokenizer's `token_to_id`, for a
+    tokenizer that places the added tokens elsewhere, such as a small sentencepiece model).
+    """
+    token_id = token_id or vocabulary.variant(variant).token_id
     return [
         [vocabulary.BOS_ID],
-        [vocab.token_id("<act>"), vocab.token_id("<search>")],
-        [vocab.token_id(t) for t in vocabulary.CR_TOKENS[2:]],
+        [token_id("<act>"), token_id("<search>")],
+        [token_id(t) for t in vocabulary.CR_TOKENS[2:]],
     ]
 
 

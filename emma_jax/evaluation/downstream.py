@@ -19,6 +19,7 @@ import numpy as np
 from emma_jax import vocabulary
 from emma_jax.data.tasks.downstream import ACTION_TASK, GROUNDING_TASK, ROUTING_TASK, DownstreamExample
 from emma_jax.evaluation import metrics
+from emma_jax.evaluation.evaluate import DecodedExample, EvalReport
 
 _SPECIAL_STRINGS = ("<s>", "</s>", "<pad>")
 _ACTION_RE = re.compile(
@@ -211,6 +212,33 @@ def predict(
     return predictions
 
 
+def eval_report(
+    predictions: Sequence[DownstreamPrediction],
+    examples: Sequence[DownstreamExample],
+    *,
+    split: str,
+    step: int | None,
+    samples_per_task: int = 5,
+) -> EvalReport:
+    """The eval launcher's report: scores per task and per `task/mission type`, counts, and the
+    first predictions of each task beside their inputs. No predictions: a report that says so."""
+    if not predictions:
+        return EvalReport(split, step, {}, {}, [])
+    results = evaluate(predictions)
+    scores = {task: values for task, values in results.items() if task != "by_mission_type"}
+    for mission, per_task in results.get("by_mission_type", {}).items():
+        scores.update({f"{task}/{mission}": values for task, values in per_task.items()})
+    sources = {(e.encoded.task, e.instance_id): e.source_text for e in examples}
+    shown: collections.Counter[str] = collections.Counter()
+    samples = []
+    for p in predictions:
+        if shown[p.task] < samples_per_task:
+            shown[p.task] += 1
+            samples.append(DecodedExample(p.task, (), (), clean(p.predicted), p.target, sources[(p.task, p.instance_id)],
+                                          {"instance": p.instance_id, "mission_type": p.mission_type}))  # fmt: skip
+    return EvalReport(split, step, scores, dict(collections.Counter(p.task for p in predictions)), samples)
+
+
 __all__ = [
     "DownstreamPrediction",
     "ParsedAction",
@@ -218,6 +246,7 @@ __all__ = [
     "action_prompt",
     "action_scores",
     "clean",
+    "eval_report",
     "evaluate",
     "grounding_scores",
     "instruction_id",

@@ -16,12 +16,14 @@ from __future__ import annotations
 import collections
 import logging
 from pathlib import Path
+from typing import Callable, Sequence
 
 import ml_collections
 
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data import downstream_pipeline as dp
+from emma_jax.data.pipeline import choose_bucket
 from emma_jax.data.sources.simbot import ObjectNames, parse_instance, read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import Tokenizer, load_tokenizer
@@ -41,7 +43,8 @@ class _TextOnly:
         return 0
 
 
-def _generated_split(count: int, seed: int) -> dp.DownstreamSplit:
+def generated_split(count: int, seed: int) -> dp.DownstreamSplit:
+    """`count` generated instructions of `seed` (synthetic_simbot_example), frames in memory."""
     rows = [ds.synthetic_simbot_example(i, seed=seed) for i in range(count)]
     instances = [parse_instance(row, f"generated{seed}:{i}") for i, (row, _) in enumerate(rows)]
     return dp.memory_split(instances, [frames for _, frames in rows], ds.synthetic_names())
@@ -64,7 +67,7 @@ def _file_split(db: str, features_dir: str, names: ObjectNames, role: str) -> dp
 def _splits(config: ml_collections.ConfigDict) -> tuple[dp.DownstreamSplit, dp.DownstreamSplit]:
     d, s = config.data, config.downstream
     if d.source == "generated_simbot":
-        return _generated_split(d.num_examples, d.seed), _generated_split(d.num_validation_examples, d.seed + 1)
+        return generated_split(d.num_examples, d.seed), generated_split(d.num_validation_examples, d.seed + 1)
     names = ObjectNames.from_arena_definitions(s.arena_definitions) if s.arena_definitions else ObjectNames()
     return _file_split(s.train_db, s.features_dir, names, "train"), _file_split(s.valid_db, s.features_dir, names, "valid")
 
@@ -90,35 +93,60 @@ def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
     )
 
 
-def downstream_datasets(
-    config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str, rows: slice, process_index: int, process_count: int
-) -> tuple[dp.DownstreamBatches, list[dict]]:
-    """The training stream (this process's `rows` of each global batch) and the validation batches."""
-    s, batch_size = config.downstream, config.train.batch_size
+def _buckets(config: ml_collections.ConfigDict, batch_size: int):
+    s = config.downstream
+    return dp.frame_buckets(s.bucket_frames, s.max_frames, batch_size, objects_per_frame=config.data.objects_per_frame,
+                            text_length=s.max_text_tokens, target_length=s.max_target_tokens)  # fmt: skip
+
+
+def _prepared(config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str):
+    """(train split, its items, validation split, its items, tokenizer) of a run."""
+    s = config.downstream
     train_split, valid_split = _splits(config)
     train_items = dp.split_items(train_split.instances, train_split.names, s.tasks, s.max_frames)
     valid_items = dp.split_items(valid_split.instances, valid_split.names, s.tasks, s.max_frames)
     variant = vocabulary.variant_for_size(model_config.vocab_size)
     tokenizer = _tokenizer(config, train_split, train_items, variant, workdir)
+    return train_split, train_items, valid_split, valid_items, tokenizer
+
+
+def downstream_datasets(
+    config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str, rows: slice, process_index: int, process_count: int
+) -> tuple[dp.DownstreamBatches, list[dict]]:
+    """The training stream (this process's `rows` of each global batch) and the validation batches."""
+    s, batch_size = config.downstream, config.train.batch_size
+    train_split, train_items, valid_split, valid_items, tokenizer = _prepared(config, model_config, workdir)
     settings = format_settings(config)
-
-    def buckets(size: int):
-        return dp.frame_buckets(s.bucket_frames, s.max_frames, size, objects_per_frame=config.data.objects_per_frame,
-                                text_length=s.max_text_tokens, target_length=s.max_target_tokens)  # fmt: skip
-
     weights = dp.sampling_weights(train_items, s.weight_temperature) if s.weighted_sampling else None
     train = dp.DownstreamBatches(
-        train_split, train_items, tokenizer, settings, buckets(batch_size),
+        train_split, train_items, tokenizer, settings, _buckets(config, batch_size),
         global_batch_size=batch_size, rows=rows, weights=weights, seed=config.data.seed,
     )  # fmt: skip
     validation = [
         batch
-        for batch, _ in dp.ordered_batches(valid_split, valid_items, tokenizer, settings, buckets(batch_size // process_count),
+        for batch, _ in dp.ordered_batches(valid_split, valid_items, tokenizer, settings, _buckets(config, batch_size // process_count),
                                            process_index=process_index, process_count=process_count)  # fmt: skip
     ]
     logger.info(
         "downstream data (%s, %s vocabulary): %d training examples %s, %d validation examples in %d batches",
-        config.data.source, variant, len(train_items), dict(collections.Counter(i.group for i in train_items)),
+        config.data.source, tokenizer.variant, len(train_items), dict(collections.Counter(i.group for i in train_items)),
         len(valid_items), len(validation),
     )  # fmt: skip
     return train, validation
+
+
+def validation_examples(
+    config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str
+) -> tuple[list[ds.DownstreamExample], Tokenizer, Callable[[Sequence[ds.DownstreamExample]], dict]]:
+    """The validation examples of a run (unaugmented), its tokenizer, and a function collating a
+    chunk of them into the smallest bucket of `train.batch_size` rows that holds it."""
+    _, _, split, items, tokenizer = _prepared(config, model_config, workdir)
+    settings = format_settings(config)
+    examples = [dp.format_item(split, item, tokenizer, settings, None) for item in items]
+    buckets = _buckets(config, config.train.batch_size)
+
+    def collate_chunk(chunk: Sequence[ds.DownstreamExample]) -> dict:
+        shape = choose_bucket(buckets, max(len(e.encoded.scene_features) for e in chunk), 0)
+        return dp.collated(chunk, shape)
+
+    return examples, tokenizer, collate_chunk

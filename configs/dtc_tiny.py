@@ -1,0 +1,35 @@
+"""A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions, a few
+minutes on a 2-core CPU:
+
+    python launch/pretrain.py --config=configs/dtc_tiny.py --workdir=runs/dtc_tiny
+
+Add `--init_checkpoint=runs/tiny --config.data.tokenizer=runs/tiny/tokenizer/sentencepiece.model`
+to start from the README's tiny pretraining run with its tokenizer (vocabulary resized to the
+combined variant). The instructions follow the original's database schema; their frames carry
+a class pattern per object, so routing, actions and grounding can be learnt. The real recipes
+are configs/dtc_modular_cr.py, dtc_modular_action.py and dtc_unified.py.
+"""
+
+from emma_jax.data.tasks.downstream import downstream_settings
+from emma_jax.training.run_config import default_config
+
+
+def get_config():
+    config = default_config()
+    config.model.preset = "emma-tiny-combined"
+    config.model.scan_layers = True  # compiles faster on CPU
+    config.data.source = "generated_simbot"
+    config.data.num_examples = 200
+    config.data.num_validation_examples = 40
+    config.train.batch_size = 16
+    config.train.num_steps = 300
+    config.train.log_every = 25
+    config.train.eval_every = 100
+    config.train.checkpoint_every = 100
+    config.optimizer.peak_learning_rate = 3e-3
+    config.optimizer.warmup_steps = 0.1
+    config.optimizer.freeze_pad_row = False  # the resized vocabulary has no padding row
+    config.downstream.update(
+        downstream_settings(max_frames=2, max_text_tokens=48, max_target_tokens=24, shuffle_objects=True)
+    )
+    return config
