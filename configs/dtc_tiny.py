@@ -1,5 +1,5 @@
-"""A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions, a few
-minutes on a 2-core CPU:
+"""A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions, about
+six minutes on a 2-core CPU (the model and optimiser of tests/test_downstream_end_to_end.py):
 
     python launch/pretrain.py --config=configs/dtc_tiny.py --workdir=runs/dtc_tiny
 
@@ -17,19 +17,22 @@ from emma_jax.training.run_config import default_config
 def get_config():
     config = default_config()
     config.model.preset = "emma-tiny-combined"
+    config.model.overrides = {
+        "d_model": 128, "encoder_ffn_dim": 256, "decoder_ffn_dim": 256, "encoder_layers": 2,
+        "decoder_layers": 2, "attention_window": (128, 128), "dropout": 0.0,
+    }  # fmt: skip
     config.model.scan_layers = True  # compiles faster on CPU
     config.data.source = "generated_simbot"
-    config.data.num_examples = 200
-    config.data.num_validation_examples = 40
+    config.data.num_examples = 300
+    config.data.num_validation_examples = 60
     config.train.batch_size = 16
-    config.train.num_steps = 300
-    config.train.log_every = 25
-    config.train.eval_every = 100
-    config.train.checkpoint_every = 100
-    config.optimizer.peak_learning_rate = 3e-3
-    config.optimizer.warmup_steps = 0.1
+    config.train.num_steps = 1500
+    config.train.log_every = 50
+    config.train.eval_every = 500
+    config.train.checkpoint_every = 500
+    config.optimizer.peak_learning_rate = 1e-3
     config.optimizer.freeze_pad_row = False  # the resized vocabulary has no padding row
     config.downstream.update(
-        downstream_settings(max_frames=2, max_text_tokens=48, max_target_tokens=24, shuffle_objects=True)
+        downstream_settings(max_frames=2, max_text_tokens=48, max_target_tokens=24, shuffle_objects=True, num_beams=1)
     )
     return config

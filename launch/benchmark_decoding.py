@@ -10,6 +10,11 @@ call, and the fastest (`tokens_per_s_best`, the least disturbed by other load).
 `loop_tokens_per_s` isolates the decoding loop: the tokens after the first over the median call
 minus the median call that generates one token (encoder, cache prefill and one step). Prints one
 JSON line per case and, with --output, writes them all to a JSON file.
+
+`roofline_tokens_per_s` (batch 1, greedy) bounds any implementation on this machine: every
+step must read the decoder weights it uses (all decoder parameters but the cross-attention
+key/value projections, which run once, plus the tied output embedding), and the bound is one
+step per median time of a jitted matrix-vector product over that many float32 bytes.
 """
 
 from __future__ import annotations
@@ -104,12 +109,42 @@ def time_case(model: Emma, params, batch_size: int, beams: int) -> dict:
     }
 
 
+def step_weight_bytes(params: dict) -> int:
+    """Bytes of the weights one decoding step reads (float32 params as stored)."""
+    def used(path) -> bool:
+        name = jax.tree_util.keystr(path)
+        cached = "encoder_attn" in name and ("k_proj" in name or "v_proj" in name)
+        return ("decoder" in name and not cached and "embed_positions" not in name) or "word_embeddings" in name
+
+    return sum(x.nbytes for path, x in jax.tree_util.tree_leaves_with_path(params) if used(path))
+
+
+def roofline_tokens_per_s(weight_bytes: int) -> float:
+    """Batch-1 steps per second if a step cost one pass over `weight_bytes` (a timed GEMV)."""
+    width = 1024
+    matrix = jax.device_put(np.ones((weight_bytes // 4 // width, width), np.float32))
+    vector = jax.device_put(np.ones((width,), np.float32))
+    gemv = jax.jit(lambda m, v: m @ v)
+    gemv(matrix, vector).block_until_ready()
+    times = []
+    for _ in range(max(FLAGS.repeats, 5)):
+        start = time.perf_counter()
+        gemv(matrix, vector).block_until_ready()
+        times.append(time.perf_counter() - start)
+    return 1.0 / statistics.median(times)
+
+
 def main(argv):
     del argv
     results = []
     for name in FLAGS.models:
         model = Emma(get_preset(name))
         params = jax.device_put(random_params(model))
+        weight_bytes = step_weight_bytes(params)
+        roofline = {"model": name, "step_weight_mb": round(weight_bytes / 1e6, 1),
+                    "roofline_tokens_per_s": round(roofline_tokens_per_s(weight_bytes), 1)}  # fmt: skip
+        print(json.dumps(roofline), flush=True)
+        results.append(roofline)
         for case in FLAGS.cases:
             batch_size, beams = (int(v) for v in case.split("x"))
             result = {"model": name, **time_case(model, params, batch_size, beams)}

@@ -29,7 +29,7 @@ from emma_jax.training.optimizer import make_optimizer
 from emma_jax.training.run_config import default_config, optimizer_config
 from emma_jax.training.step import train_step
 
-STEPS, BATCH, LEARNING_RATE, LABEL_SMOOTHING = 1500, 16, 1e-3, 0.0
+STEPS, BATCH, LEARNING_RATE, LABEL_SMOOTHING = 2500, 16, 1e-3, 0.0
 MODEL = {"d_model": 128, "encoder_ffn_dim": 256, "decoder_ffn_dim": 256, "encoder_layers": 2,
          "decoder_layers": 2, "attention_window": (128, 128), "dropout": 0.0}  # fmt: skip
 

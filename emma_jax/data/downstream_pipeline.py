@@ -13,7 +13,6 @@ smallest frame bucket that holds the global batch; its position is {"next_batch"
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 from pathlib import Path
@@ -191,6 +190,11 @@ def frame_buckets(bucket_frames: Sequence[int], max_frames: int, batch_size: int
     return tuple(BatchShape(batch_size, f, f * objects_per_frame, text_length, target_length) for f in counts)
 
 
+def bucket_for(buckets: Sequence[BatchShape], num_frames: int) -> BatchShape:
+    """The smallest bucket with `num_frames` frames (`frame_buckets` give each frame its regions)."""
+    return choose_bucket(buckets, num_frames, 0)
+
+
 def collated(examples: Sequence[ds.DownstreamExample], shape: BatchShape) -> Batch:
     """`examples` padded into `shape`, labels of the past actions ignored."""
     batch = collate([e.encoded for e in examples], shape)
@@ -224,7 +228,6 @@ class DownstreamBatches:
         self.split, self.items, self.tokenizer, self.settings = split, list(items), tokenizer, settings
         self.buckets, self.global_batch_size, self.rows = tuple(buckets), global_batch_size, rows
         self.weights, self.seed, self.next_batch = weights, seed, 0
-        self.drawn: collections.Counter[str] = collections.Counter()  # this process's examples per group
 
     def draw(self, k: int) -> np.ndarray:
         """The item indices of global batch k."""
@@ -239,14 +242,13 @@ class DownstreamBatches:
 
     def batch(self, k: int) -> Batch:
         drawn = self.draw(k)
-        shape = choose_bucket(self.buckets, max(self.items[i].num_frames for i in drawn), 0)
+        shape = bucket_for(self.buckets, max(self.items[i].num_frames for i in drawn))
         local = range(self.global_batch_size)[self.rows]
         examples = [
             format_item(self.split, self.items[drawn[slot]], self.tokenizer, self.settings,
                         slot_rng(self.seed, TRAIN_STREAM, k, slot))
             for slot in local
         ]  # fmt: skip
-        self.drawn.update(self.items[drawn[slot]].group for slot in local)
         return collated(examples, dataclasses.replace(shape, batch_size=len(local)))
 
     def __iter__(self) -> Iterator[Batch]:
@@ -289,7 +291,7 @@ def ordered_batches(
     batch_size = buckets[0].batch_size
     for b in range(-(-max(len(s) for s in shares) // batch_size)):
         parts = [share[b * batch_size : (b + 1) * batch_size] for share in shares]
-        shape = choose_bucket(buckets, max(items[i].num_frames for part in parts for i in part), 0)
+        shape = bucket_for(buckets, max(items[i].num_frames for part in parts for i in part))
         mine = parts[process_index]
         examples = [format_item(split, items[i], tokenizer, settings, None) for i in mine]
         if examples:

@@ -23,7 +23,6 @@ import ml_collections
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data import downstream_pipeline as dp
-from emma_jax.data.pipeline import choose_bucket
 from emma_jax.data.sources.simbot import ObjectNames, parse_instance, read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import Tokenizer, load_tokenizer
@@ -68,7 +67,12 @@ def _splits(config: ml_collections.ConfigDict) -> tuple[dp.DownstreamSplit, dp.D
     d, s = config.data, config.downstream
     if d.source == "generated_simbot":
         return generated_split(d.num_examples, d.seed), generated_split(d.num_validation_examples, d.seed + 1)
-    names = ObjectNames.from_arena_definitions(s.arena_definitions) if s.arena_definitions else ObjectNames()
+    if s.arena_definitions:
+        names = ObjectNames.from_arena_definitions(s.arena_definitions)
+    else:
+        logger.warning("no downstream.arena_definitions: objects are named by their ids, and without "
+                       "detector classes no positive example is turned into a negative")  # fmt: skip
+        names = ObjectNames()
     return _file_split(s.train_db, s.features_dir, names, "train"), _file_split(s.valid_db, s.features_dir, names, "valid")
 
 
@@ -146,7 +150,7 @@ def validation_examples(
     buckets = _buckets(config, config.train.batch_size)
 
     def collate_chunk(chunk: Sequence[ds.DownstreamExample]) -> dict:
-        shape = choose_bucket(buckets, max(len(e.encoded.scene_features) for e in chunk), 0)
+        shape = dp.bucket_for(buckets, max(len(e.encoded.scene_features) for e in chunk))
         return dp.collated(chunk, shape)
 
     return examples, tokenizer, collate_chunk

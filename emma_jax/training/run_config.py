@@ -12,13 +12,14 @@ from typing import Any
 import ml_collections
 
 from emma_jax.configs import EmmaConfig, get_preset
-from emma_jax.data.batch import PRETRAINING_TASK_NAMES
+from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
+from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
 from emma_jax.training.optimizer import DECAY_MASKS, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
 
 PARALLEL_MODES = ("jit", "pmap")
-DATA_SOURCES = ("synthetic", "generated", "tfds", "simbot", "generated_simbot")
+DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES
 MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
 
@@ -150,6 +151,12 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for name in ("batch_size", "num_steps", "grad_accum_steps", "log_every", "checkpoint_every", "keep_checkpoints"):
         if config.train[name] <= 0:
             problems.append(f"train.{name} must be positive, got {config.train[name]}")
+    if config.data.source in DOWNSTREAM_SOURCES:
+        unknown = sorted(set(config.downstream.tasks) - set(DOWNSTREAM_TASK_NAMES))
+        if unknown or not config.downstream.tasks:
+            problems.append(f"downstream.tasks must be some of {DOWNSTREAM_TASK_NAMES}, got {list(config.downstream.tasks)}")
+        if config.downstream.max_frames < 1:
+            problems.append(f"downstream.max_frames must be positive, got {config.downstream.max_frames}")
     if config.parallel.mode == "pmap" and config.parallel.model != 1:
         problems.append("parallel.mode='pmap' is data parallel only: parallel.model must be 1")
     try:

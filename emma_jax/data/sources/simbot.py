@@ -158,7 +158,6 @@ def read_action_frames(path: Path, *, item: str, expected: int | None = None) ->
     ]
 
 
-
 # --- object names ---------------------------------------------------------------------------
 
 @dataclasses.dataclass(frozen=True)
