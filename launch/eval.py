@@ -72,12 +72,13 @@ def main(argv) -> None:
         report, decoding_config = _downstream_report(config, model, params, run_dir, step)
     else:
         decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
+        batches = _validation_batches(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
         tokenizer_path = _tokenizer_path(config, run_dir)
         decode_text = evaluate.ids_to_text
         if tokenizer_path:
             decode_text = _text_decoder(load_tokenizer(tokenizer_path, variant=vocabulary.variant_for_size(model_cfg.vocab_size)))
-        report = evaluate.evaluate(model, params, _validation_batches(config, model_cfg, run_dir), decoding_config,
-                                   split=_SPLIT.value, step=step, decode_text=decode_text, samples_per_task=_SAMPLES.value)
+        report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
+                                   decode_text=decode_text, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
     logging.info("evaluated %d examples of %r at step %d with %s; wrote %s", report.num_examples, _SPLIT.value,
                  step, dataclasses.asdict(decoding_config), paths)

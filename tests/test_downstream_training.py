@@ -118,3 +118,12 @@ def test_simbot_source_names_what_it_lacks(tmp_path):
     c.downstream.update(train_db="x.db", valid_db="y.db", features_dir=str(tmp_path))
     with pytest.raises(Exception, match="x.db"):
         downstream_datasets(c, model_config(c), str(tmp_path), slice(0, 8), 0, 1)
+
+
+def test_run_config_checks_the_downstream_tasks():
+    from emma_jax.training.run_config import validate
+
+    c = load_recipe("dtc_unified")
+    c.downstream.tasks = (ds.ROUTING_TASK, "navigation")
+    with pytest.raises(ValueError, match=r"downstream.tasks must be some of .*got \['contextual_routing', 'navigation'\]"):
+        validate(c)
