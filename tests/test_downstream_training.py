@@ -116,7 +116,7 @@ def test_simbot_source_names_what_it_lacks(tmp_path):
     with pytest.raises(ValueError, match="needs downstream.train_db and downstream.features_dir"):
         downstream_datasets(c, model_config(c), str(tmp_path), slice(0, 8), 0, 1)
     c.downstream.update(train_db="x.db", valid_db="y.db", features_dir=str(tmp_path))
-    with pytest.raises(Exception, match="x.db"):
+    with pytest.raises(FileNotFoundError, match="SimBot database not found: x.db"):
         downstream_datasets(c, model_config(c), str(tmp_path), slice(0, 8), 0, 1)
 
 

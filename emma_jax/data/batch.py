@@ -256,6 +256,33 @@ def filler_batch(
     )
 
 
+class IndexedBatches:
+    """A stream whose k-th batch is `batch(k)`, a function of k alone; its position, stored in
+    checkpoints, is {"next_batch": k}, so a resumed run reads on exactly."""
+
+    next_batch: int = 0
+
+    def batch(self, k: int) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def __iter__(self) -> "IndexedBatches":
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        batch = self.batch(self.next_batch)
+        self.next_batch += 1
+        return batch
+
+    def state(self) -> dict[str, int]:
+        return {"next_batch": self.next_batch}
+
+    def restore(self, position: dict[str, int]) -> None:
+        self.next_batch = int(position["next_batch"])
+
+    def close(self) -> None:
+        """Nothing runs in the background."""
+
+
 def synthetic_examples(
     num_examples: int,
     shape: BatchShape,

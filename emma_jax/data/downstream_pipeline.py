@@ -20,7 +20,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from emma_jax.data.batch import BatchShape, collate, filler_batch
+from emma_jax.data.batch import BatchShape, IndexedBatches, collate, filler_batch
 from emma_jax.data.instances import Frame
 from emma_jax.data.pipeline import choose_bucket, slot_rng
 from emma_jax.data.sources.simbot import ObjectNames, SimBotInstance, feature_paths, read_action_frames
@@ -204,7 +204,7 @@ def collated(examples: Sequence[ds.DownstreamExample], shape: BatchShape) -> Bat
 # --- streams --------------------------------------------------------------------------------
 
 
-class DownstreamBatches:
+class DownstreamBatches(IndexedBatches):
     """The training stream: global batch k drawn from (seed, k), this process's rows formatted.
 
     `weights` (sum 1): draws with replacement; None: the items shuffled anew every epoch.
@@ -227,7 +227,7 @@ class DownstreamBatches:
             raise ValueError("the training split has no examples of the configured tasks")
         self.split, self.items, self.tokenizer, self.settings = split, list(items), tokenizer, settings
         self.buckets, self.global_batch_size, self.rows = tuple(buckets), global_batch_size, rows
-        self.weights, self.seed, self.next_batch = weights, seed, 0
+        self.weights, self.seed = weights, seed
 
     def draw(self, k: int) -> np.ndarray:
         """The item indices of global batch k."""
@@ -250,23 +250,6 @@ class DownstreamBatches:
             for slot in local
         ]  # fmt: skip
         return collated(examples, dataclasses.replace(shape, batch_size=len(local)))
-
-    def __iter__(self) -> Iterator[Batch]:
-        return self
-
-    def __next__(self) -> Batch:
-        batch = self.batch(self.next_batch)
-        self.next_batch += 1
-        return batch
-
-    def state(self) -> dict[str, int]:
-        return {"next_batch": self.next_batch}
-
-    def restore(self, position: dict[str, int]) -> None:
-        self.next_batch = int(position["next_batch"])
-
-    def close(self) -> None:
-        """Nothing runs in the background."""
 
 
 def ordered_batches(

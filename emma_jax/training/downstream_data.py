@@ -63,27 +63,41 @@ def _file_split(db: str, features_dir: str, names: ObjectNames, role: str) -> dp
     return dp.file_split(kept, Path(features_dir), names)
 
 
-def _splits(config: ml_collections.ConfigDict) -> tuple[dp.DownstreamSplit, dp.DownstreamSplit]:
+def _names(config: ml_collections.ConfigDict) -> ObjectNames:
+    if config.downstream.arena_definitions:
+        return ObjectNames.from_arena_definitions(config.downstream.arena_definitions)
+    logger.warning("no downstream.arena_definitions: objects are named by their ids, and without "
+                   "detector classes no positive example is turned into a negative")  # fmt: skip
+    return ObjectNames()
+
+
+def _split(config: ml_collections.ConfigDict, role: str) -> dp.DownstreamSplit:
+    """The "train" or "valid" split of the configured source."""
     d, s = config.data, config.downstream
     if d.source == "generated_simbot":
-        return generated_split(d.num_examples, d.seed), generated_split(d.num_validation_examples, d.seed + 1)
-    if s.arena_definitions:
-        names = ObjectNames.from_arena_definitions(s.arena_definitions)
-    else:
-        logger.warning("no downstream.arena_definitions: objects are named by their ids, and without "
-                       "detector classes no positive example is turned into a negative")  # fmt: skip
-        names = ObjectNames()
-    return _file_split(s.train_db, s.features_dir, names, "train"), _file_split(s.valid_db, s.features_dir, names, "valid")
+        return generated_split(d.num_examples, d.seed) if role == "train" else generated_split(d.num_validation_examples, d.seed + 1)
+    return _file_split(s[f"{role}_db"], s.features_dir, _names(config), role)
 
 
-def _tokenizer(config, split, items, variant: str, workdir: str) -> Tokenizer:
+def _tokenizer(config, model_config: EmmaConfig, workdir: str, train: Callable[[], dp.DownstreamSplit]) -> Tokenizer:
+    """`data.tokenizer`, or for generated data the one trained on the strings of `train()`."""
+    variant = vocabulary.variant_for_size(model_config.vocab_size)
     if config.data.tokenizer:
         return load_tokenizer(config.data.tokenizer, variant)
     if config.data.source != "generated_simbot":
         raise ValueError("data.tokenizer must name a tokenizer (the released BPE folder or a sentencepiece .model)")
-    settings = dp.FormatSettings()
-    examples = [dp.format_item(split, item, _TextOnly(), settings, None) for item in items]
-    return workdir_tokenizer([t for e in examples for t in (e.source_text, e.target_text)], workdir, variant)
+
+    def lines() -> list[str]:
+        split = train()
+        items = _items(config, split)
+        examples = [dp.format_item(split, item, _TextOnly(), dp.FormatSettings(), None) for item in items]
+        return [t for e in examples for t in (e.source_text, e.target_text)]
+
+    return workdir_tokenizer(lines, workdir, variant)
+
+
+def _items(config: ml_collections.ConfigDict, split: dp.DownstreamSplit) -> list[dp.DownstreamItem]:
+    return dp.split_items(split.instances, split.names, config.downstream.tasks, config.downstream.max_frames)
 
 
 def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
@@ -103,23 +117,14 @@ def _buckets(config: ml_collections.ConfigDict, batch_size: int):
                             text_length=s.max_text_tokens, target_length=s.max_target_tokens)  # fmt: skip
 
 
-def _prepared(config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str):
-    """(train split, its items, validation split, its items, tokenizer) of a run."""
-    s = config.downstream
-    train_split, valid_split = _splits(config)
-    train_items = dp.split_items(train_split.instances, train_split.names, s.tasks, s.max_frames)
-    valid_items = dp.split_items(valid_split.instances, valid_split.names, s.tasks, s.max_frames)
-    variant = vocabulary.variant_for_size(model_config.vocab_size)
-    tokenizer = _tokenizer(config, train_split, train_items, variant, workdir)
-    return train_split, train_items, valid_split, valid_items, tokenizer
-
-
 def downstream_datasets(
     config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str, rows: slice, process_index: int, process_count: int
 ) -> tuple[dp.DownstreamBatches, list[dict]]:
     """The training stream (this process's `rows` of each global batch) and the validation batches."""
     s, batch_size = config.downstream, config.train.batch_size
-    train_split, train_items, valid_split, valid_items, tokenizer = _prepared(config, model_config, workdir)
+    train_split, valid_split = _split(config, "train"), _split(config, "valid")
+    train_items, valid_items = _items(config, train_split), _items(config, valid_split)
+    tokenizer = _tokenizer(config, model_config, workdir, lambda: train_split)
     settings = format_settings(config)
     weights = dp.sampling_weights(train_items, s.weight_temperature) if s.weighted_sampling else None
     train = dp.DownstreamBatches(
@@ -144,7 +149,9 @@ def validation_examples(
 ) -> tuple[list[ds.DownstreamExample], Tokenizer, Callable[[Sequence[ds.DownstreamExample]], dict]]:
     """The validation examples of a run (unaugmented), its tokenizer, and a function collating a
     chunk of them into the smallest bucket of `train.batch_size` rows that holds it."""
-    _, _, split, items, tokenizer = _prepared(config, model_config, workdir)
+    split = _split(config, "valid")
+    items = _items(config, split)
+    tokenizer = _tokenizer(config, model_config, workdir, lambda: _split(config, "train"))
     settings = format_settings(config)
     examples = [dp.format_item(split, item, tokenizer, settings, None) for item in items]
     buckets = _buckets(config, config.train.batch_size)

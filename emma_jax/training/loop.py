@@ -22,7 +22,7 @@ import ml_collections
 import numpy as np
 
 from emma_jax.configs import EmmaConfig
-from emma_jax.data.batch import TASK_NAMES, BatchShape, collate, synthetic_examples
+from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
 from emma_jax.model import Emma, init_variables
 from emma_jax.training import checkpoints, parallel
 from emma_jax.training.losses import LossTerms
@@ -44,36 +44,16 @@ class NonFiniteLossError(RuntimeError):
 # --- data ------------------------------------------------------------------------------------
 
 
-class SyntheticBatches:
-    """Global batch k = examples [kB, (k+1)B) of a fixed generated pool (cycled); this process's rows.
+class SyntheticBatches(IndexedBatches):
+    """Global batch k = examples [kB, (k+1)B) of a fixed generated pool (cycled); this process's rows."""
 
-    The position is {"next_batch": k}, stored in checkpoints, so a resumed run reads on exactly.
-    """
-
-    def __init__(self, examples, shape: BatchShape, rows: slice, next_batch: int = 0):
-        self._examples, self._shape, self._rows, self.next_batch = examples, shape, rows, next_batch
+    def __init__(self, examples, shape: BatchShape, rows: slice):
+        self._examples, self._shape, self._rows = examples, shape, rows
 
     def batch(self, k: int) -> Batch:
         size = self._shape.batch_size
         picked = [self._examples[(k * size + i) % len(self._examples)] for i in range(size)[self._rows]]
         return collate(picked, dataclasses.replace(self._shape, batch_size=len(picked)))
-
-    def __iter__(self) -> Iterator[Batch]:
-        return self
-
-    def __next__(self) -> Batch:
-        batch = self.batch(self.next_batch)
-        self.next_batch += 1
-        return batch
-
-    def state(self) -> dict[str, int]:
-        return {"next_batch": self.next_batch}
-
-    def restore(self, position: dict[str, int]) -> None:
-        self.next_batch = int(position["next_batch"])
-
-    def close(self) -> None:
-        """Nothing to stop (the pipeline sources stop their prefetching here)."""
 
 
 def make_datasets(

@@ -15,7 +15,7 @@ import logging
 import os
 import re
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import ml_collections
 
@@ -64,9 +64,9 @@ def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[
     return [line for line in lines if line.strip()]
 
 
-def workdir_tokenizer(lines: Sequence[str], workdir: str, variant: str = "base") -> Tokenizer:
-    """A sentencepiece model trained on `lines` into `<workdir>/tokenizer` (deterministic, one
-    thread), or the one already there.
+def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: str, variant: str = "base") -> Tokenizer:
+    """A sentencepiece model trained on `lines()` into `<workdir>/tokenizer` (deterministic, one
+    thread), or the one already there (then `lines` is not called).
 
     Every process of a multi-host run trains the same model under its own name and moves it into
     place atomically, so none reads a half-written file.
@@ -77,7 +77,7 @@ def workdir_tokenizer(lines: Sequence[str], workdir: str, variant: str = "base")
         directory.mkdir(parents=True, exist_ok=True)
         own = directory / f"generated_{os.getpid()}"
         text = own.with_suffix(".txt")
-        text.write_text("\n".join(lines) + "\n")
+        text.write_text("\n".join(lines()) + "\n")
         trained = train_sentencepiece(text, own, vocab_size=GENERATED_TOKENIZER_PIECES)
         os.replace(trained, model)
         for leftover in (text, own.with_suffix(".vocab")):
@@ -126,7 +126,7 @@ def pretraining_datasets(
     if tokenizer is None:
         if d.source != "generated":
             raise ValueError("data.tokenizer must name a tokenizer (the released BPE folder or a sentencepiece .model)")
-        tokenizer = workdir_tokenizer(_split_text(train_split), workdir)
+        tokenizer = workdir_tokenizer(lambda: _split_text(train_split), workdir)
     local_batch = batch_size // process_count
     buckets = tuple(
         BatchShape(local_batch, f, f * d.objects_per_frame, d.text_length, d.target_length) for f in sorted(set(d.bucket_frames))

@@ -22,6 +22,7 @@ PARALLEL_MODES = ("jit", "pmap")
 DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES
 MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
+DTC_RECIPES = ("paper", "original")  # configs/dtc_*.py: the paper's settings, or the original's
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -93,6 +94,24 @@ def default_config() -> ml_collections.ConfigDict:
     )
     c.lock()
     c.model.overrides.unlock()  # any EmmaConfig field; checked by EmmaConfig.from_dict
+    return c
+
+
+def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigDict:
+    """The start of a DTC recipe (configs/dtc_*.py): `preset` fine-tuned as the paper does (10K
+    steps, batch 256, AdamW 1e-4, weight decay 0.01, 1K warm-up, label smoothing 0.1) on the
+    `simbot` source, with these `downstream` settings. The pad row trains: a resized vocabulary
+    has no padding row. `recipe` ("paper" or "original") is checked here; the recipe file applies
+    the original's differences."""
+    if recipe not in DTC_RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; expected one of {DTC_RECIPES}")
+    c = default_config()
+    c.model.preset = preset
+    c.data.source = "simbot"  # with downstream.train_db/valid_db/features_dir/arena_definitions, data.tokenizer
+    c.train.num_steps, c.train.batch_size, c.train.label_smoothing = 10_000, 256, 0.1
+    c.optimizer.peak_learning_rate, c.optimizer.warmup_steps, c.optimizer.weight_decay = 1e-4, 1_000, 0.01
+    c.optimizer.freeze_pad_row = False
+    c.downstream.update(downstream_settings(**downstream))
     return c
 
 
