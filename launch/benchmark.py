@@ -21,6 +21,8 @@ import time
 
 from absl import app, flags
 
+from emma_jax import host_memory
+
 _PRESETS = flags.DEFINE_list("presets", ["emma-small", "emma-base"], "Model sizes.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (parameters stay float32).")
 _STEPS = flags.DEFINE_integer("steps", 10, "Timed steps (after 2 warm-up steps).")
@@ -29,6 +31,10 @@ _SCAN = flags.DEFINE_bool("scan_layers", False, "Scan over layers.")
 _ONE = flags.DEFINE_string("one", None, "Internal: run one 'preset,dtype' and print JSON.")
 
 FRAMES, OBJECTS_PER_FRAME, TEXT, TARGET = 2, 36, 40, 20
+
+
+def _page_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 def _timed(fn, *args, steps: int) -> list[float]:
@@ -98,7 +104,9 @@ def run_one(preset: str, dtype: str, *, batch_size: int, steps: int, scan_layers
         holder[0], metrics = compiled(holder[0], b)
         return metrics["loss"]
 
+    faults_before = _page_faults()
     train_times = _timed(one_step, batch, steps=steps)
+    faults_per_step = (_page_faults() - faults_before) / (steps + 2)
     forward = jax.jit(lambda p, b: model.apply({"params": p}, **model_inputs(b)).logits)
     forward_times = _timed(forward, holder[0].params, batch, steps=steps)
     train_s = statistics.median(train_times)
@@ -118,6 +126,7 @@ def run_one(preset: str, dtype: str, *, batch_size: int, steps: int, scan_layers
         "matmul_peak_gflops": peak / 1e9,
         "flop_utilisation": flops / train_s / peak,
         "peak_memory_gib": _peak_memory_bytes() / 2**30,
+        "page_faults_per_step": faults_per_step,
     }
 
 
@@ -128,7 +137,7 @@ def main(argv) -> None:
         result = run_one(preset, dtype, batch_size=_BATCH.value, steps=_STEPS.value, scan_layers=_SCAN.value)
         print("RESULT " + json.dumps(result))
         return
-    header = f"{'preset':<11} {'dtype':<9} {'step s':>7} {'ex/s':>6} {'tok/s':>7} {'fwd s':>7} {'GFLOP':>7} {'peak GF/s':>9} {'util':>5} {'mem GiB':>7}"
+    header = f"{'preset':<11} {'dtype':<9} {'step s':>7} {'ex/s':>6} {'tok/s':>7} {'fwd s':>7} {'GFLOP':>7} {'peak GF/s':>9} {'util':>5} {'mem GiB':>7} {'faults/step':>11}"
     print(header)
     for preset in _PRESETS.value:
         for dtype in _DTYPES.value:
@@ -142,9 +151,10 @@ def main(argv) -> None:
             r = json.loads(lines[0][len("RESULT "):])
             print(f"{preset:<11} {dtype:<9} {r['train_step_s']:7.3f} {r['examples_per_s']:6.1f} {r['tokens_per_s']:7.0f} "
                   f"{r['eval_forward_s']:7.3f} {r['step_gflops']:7.1f} {r['matmul_peak_gflops']:9.1f} "
-                  f"{r['flop_utilisation']:5.0%} {r['peak_memory_gib']:7.2f}")
+                  f"{r['flop_utilisation']:5.0%} {r['peak_memory_gib']:7.2f} {r['page_faults_per_step']:11.0f}")
             print("  " + json.dumps(r))
 
 
 if __name__ == "__main__":
+    host_memory.restart_with_huge_pages()
     app.run(main)

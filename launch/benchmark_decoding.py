@@ -31,7 +31,7 @@ import jax
 import numpy as np
 from flax.linen import meta
 
-from emma_jax import vocabulary
+from emma_jax import host_memory, vocabulary
 from emma_jax.configs import get_preset
 from emma_jax.evaluation import decoding
 from emma_jax.model import Emma
@@ -157,4 +157,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    host_memory.restart_with_huge_pages()
     app.run(main)

@@ -22,6 +22,8 @@ import os
 from absl import app, flags
 from ml_collections import config_flags
 
+from emma_jax import host_memory
+
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (configs/*.py).", lock_config=True)
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "A run's workdir or its checkpoints/ directory.")
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest complete one).")
@@ -167,4 +169,5 @@ def _latest_step(checkpoints, checkpoint_dir: str) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.restart_with_huge_pages()
     app.run(main)

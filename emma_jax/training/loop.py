@@ -393,7 +393,6 @@ def train(
             "train/loss": float(last["loss"]),
             "train/learning_rate": float(last["learning_rate"]),
             "train/grad_norm": float(last["grad_norm"]),
-            "train/update_norm": float(last["update_norm"]),
             "train/param_norm": float(last["param_norm"]),
             "train/steps_per_s": steps_per_s,
             "train/examples_per_s": steps_per_s * t.batch_size,

@@ -1,0 +1,79 @@
+"""The launchers' restart with glibc's huge-pages tunable, and what it does to page faults."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from emma_jax import host_memory
+
+GLIBC_LINUX = host_memory._is_glibc_linux()
+THP_FILE = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+def test_huge_pages_env_adds_the_tunable_once_and_keeps_the_others():
+    if not GLIBC_LINUX:
+        assert host_memory.huge_pages_env({"A": "1"}) == {"A": "1"}
+        return
+    added = host_memory.huge_pages_env({"A": "1"})
+    assert added == {"A": "1", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
+    assert host_memory.huge_pages_env(added) == added
+    joined = host_memory.huge_pages_env({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"})
+    assert joined["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
+    opted_out = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}
+    assert host_memory.huge_pages_env(opted_out) == opted_out
+
+
+def _run_script(tmp_path, body: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    script = tmp_path / "launcher.py"
+    script.write_text(textwrap.dedent(body))
+    return subprocess.run([sys.executable, str(script), "--flag=1"], capture_output=True, text=True, env=env, timeout=300)
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="the tunable is glibc's")
+def test_restart_reexecutes_once_with_the_same_arguments(tmp_path):
+    body = """
+        import os, sys
+        print("start", os.environ.get("GLIBC_TUNABLES"), sys.argv[1:], flush=True)
+        from emma_jax import host_memory
+        host_memory.restart_with_huge_pages()
+        print("running", os.environ["GLIBC_TUNABLES"])
+    """
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    out = _run_script(tmp_path, body, env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "start None ['--flag=1']",
+        "start glibc.malloc.hugetlb=1 ['--flag=1']",
+        "running glibc.malloc.hugetlb=1",
+    ]
+
+
+@pytest.mark.skipif(
+    not GLIBC_LINUX or not THP_FILE.exists() or "[never]" in THP_FILE.read_text(),
+    reason="needs glibc and transparent huge pages in madvise or always mode",
+)
+def test_huge_pages_cut_the_page_faults_of_repeated_xla_calls(tmp_path):
+    """A jitted call with a 256 MB temporary faults ~65K pages per call without the tunable."""
+    body = """
+        import resource
+        import jax, jax.numpy as jnp
+        f = jax.jit(lambda x: jnp.sum(jnp.sin(jnp.outer(x, x)) * 2.0))  # (8192, 8192) temporary
+        x = jnp.arange(8192, dtype=jnp.float32)
+        for _ in range(2):
+            f(x).block_until_ready()
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(5):
+            f(x).block_until_ready()
+        print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 5)
+    """
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    default = int(_run_script(tmp_path, body, {**env, "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}).stdout)
+    huge = int(_run_script(tmp_path, body, host_memory.huge_pages_env(env)).stdout)
+    assert default > 30_000, default  # the temporary is faulted in 4 KiB at a time
+    assert huge < default / 10, (huge, default)
