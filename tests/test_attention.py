@@ -129,6 +129,27 @@ def test_banded_attention_equals_dense(window, length, mask_dims):
     np.testing.assert_allclose(np.asarray(banded), np.asarray(dense), atol=2e-6)
 
 
+@pytest.mark.parametrize("impl", ["dense", "banded"])
+@pytest.mark.parametrize("mask_dims", [2, 3])
+def test_global_queries_of_the_text_segment_alone_give_the_same_result(impl, mask_dims):
+    """The encoder projects global queries for the last T (text) positions only."""
+    rng = np.random.default_rng(7 + mask_dims)
+    batch, length, window = 3, 90, 16
+    text_start = length - 30
+    if mask_dims == 2:
+        real, is_global = layout(batch, length, text_start, rng)
+        attention_mask = real.astype(np.int32)
+    else:
+        attention_mask, is_global = random_temporal_mask(rng, batch, length, text_start)
+    masks = encoder_masks(jnp.asarray(attention_mask), jnp.asarray(is_global, jnp.int32))
+    local, global_ = random_qkv(rng, batch, length), random_qkv(rng, batch, length)
+    text_query = (global_[0][:, text_start:],) + tuple(global_[1:])
+    kw = dict(impl=impl, max_global_tokens=length - text_start)
+    full = longformer_attention(local, global_, masks, window, **kw)
+    text_only = longformer_attention(local, text_query, masks, window, **kw)
+    np.testing.assert_array_equal(np.asarray(text_only), np.asarray(full))
+
+
 def test_unknown_attention_impl_is_refused():
     masks = encoder_masks(jnp.ones((1, 4), jnp.int32), jnp.zeros((1, 4), jnp.int32))
     qkv = random_qkv(np.random.default_rng(0), 1, 4)

@@ -128,6 +128,7 @@ def broken(batch, **changes):
         (lambda b: {"scene_features": b["scene_features"][..., :10]}, "scene_features: expected shape (4, 2, 1024)"),
         (lambda b: {"attention_mask": b["attention_mask"][:, :-1]}, "attention_mask: expected (B, S) = (4, 15)"),
         (lambda b: {"global_attention_mask": b["global_attention_mask"][:, 1:]}, "global_attention_mask: expected shape (4, 15)"),
+        (lambda b: {"global_attention_mask": np.ones_like(b["global_attention_mask"])}, "global_attention_mask: only text tokens (the last 7 positions) may be global, rows [0, 1, 2, 3]"),
         (lambda b: {"scene_frame_tokens": np.full_like(b["scene_frame_tokens"], 50)}, "scene_frame_tokens: expected frame sentinel ids 105..354 or pad 1, got 50"),
         (lambda b: {"object_frame_tokens": np.full_like(b["object_frame_tokens"], 400)}, "object_frame_tokens: expected frame sentinel ids"),
         (lambda b: {"visual_token_ids": np.full_like(b["visual_token_ids"], 200)}, "visual_token_ids: expected visual sentinel ids 5..104 or pad 1, got 200"),

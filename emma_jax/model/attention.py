@@ -68,14 +68,29 @@ def _masked_softmax(scores: jax.Array, allowed: jax.Array) -> jax.Array:
     return jax.nn.softmax(jnp.where(allowed, scores, MASK_VALUE), axis=-1)
 
 
-def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
-    """softmax(q·k masked) · v with the softmax in float32.
+def _swap_heads(x: jax.Array) -> jax.Array:
+    """(B, L, H, dh) <-> (B, H, L, dh)."""
+    return jnp.swapaxes(x, 1, 2)
 
-    query (B, Q, H, dh), already scaled; key/value (B, K, H, dh); allowed broadcastable to (B, Q, K).
+
+def heads_first_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
+    """softmax(q·k masked) · v with the softmax in float32, on heads-first arrays.
+
+    query (B, H, Q, dh), already scaled; key/value (B, H, K, dh); allowed broadcastable to
+    (B, Q, K). Returns (B, H, Q, dh).
     """
-    scores = jnp.einsum("bqhd,bkhd->bhqk", query, key, preferred_element_type=jnp.float32)
+    scores = jnp.einsum("bhqd,bhkd->bhqk", query, key, preferred_element_type=jnp.float32)
     probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
-    return jnp.einsum("bhqk,bkhd->bqhd", probs, value)
+    return jnp.einsum("bhqk,bhkd->bhqd", probs, value)
+
+
+def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
+    """`heads_first_attention` on (B, L, H, dh) arrays, output (B, Q, H, dh).
+
+    The explicit transposes are deliberate: given the (B, L, H, dh) einsums directly, XLA:CPU
+    picks layouts that make the attention 2.6× slower (docs/benchmarks.md).
+    """
+    return _swap_heads(heads_first_attention(*map(_swap_heads, (query, key, value)), allowed))
 
 
 def cached_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
@@ -83,9 +98,7 @@ def cached_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed
 
     The heads-first layout lets each step read the cache without transposing it.
     """
-    scores = jnp.einsum("bqhd,bhkd->bhqk", query, key, preferred_element_type=jnp.float32)
-    probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
-    return jnp.einsum("bhqk,bhkd->bqhd", probs, value)
+    return _swap_heads(heads_first_attention(_swap_heads(query), key, value, allowed))
 
 
 def longformer_attention(
@@ -99,8 +112,10 @@ def longformer_attention(
 ) -> jax.Array:
     """EMMA's encoder self-attention. Inputs (B, S, H, dh) with q scaled; output (B, S, H, dh).
 
-    `impl="banded"` needs a static `attention_window` and `max_global_tokens` >= the number
-    of global tokens in any row (the text length, since only text tokens are global).
+    The global query may cover only the last T <= S positions, (B, T, H, dh): global tokens are
+    text tokens, which come last, so the encoder projects global queries for the text alone.
+    Every global token must lie among those T positions. `impl="banded"` needs a static
+    `attention_window` and `max_global_tokens` >= the number of global tokens in any row.
     """
     if impl == "dense":
         out = _dense_longformer(local_qkv, global_qkv, masks, attention_window)
@@ -113,13 +128,20 @@ def longformer_attention(
     return jnp.where(masks.zero_rows[:, :, None, None], jnp.zeros_like(out), out)
 
 
+def _global_query_start(local_qkv, global_qkv) -> int:
+    """The first position the global queries cover."""
+    return local_qkv[0].shape[1] - global_qkv[0].shape[1]
+
+
 def _dense_longformer(local_qkv, global_qkv, masks, attention_window):
+    start = _global_query_start(local_qkv, global_qkv)
     positions = jnp.arange(local_qkv[0].shape[1])
     band = window_band(positions, positions, attention_window)
     local_allowed = (band[None] & masks.local_keys) | masks.global_keys[:, None, :]
     local = dot_product_attention(*local_qkv, local_allowed)
     global_ = dot_product_attention(*global_qkv, masks.global_query_keys[:, None, :])
-    return jnp.where(masks.is_global[:, :, None, None], global_, local)
+    tail = jnp.where(masks.is_global[:, start:, None, None], global_, local[:, start:])
+    return jnp.concatenate([local[:, :start], tail], axis=1)
 
 
 def _blocks_with_neighbours(x: jax.Array, block: int, num_blocks: int) -> jax.Array:
@@ -184,7 +206,9 @@ def _banded_longformer(local_qkv, global_qkv, masks, attention_window: int, max_
     local = local + jnp.einsum("bhnqk,bnkhd->bnqhd", probs[..., max_global_tokens:], value_band)
     local = local.reshape(batch, num_blocks * block, heads, head_dim)[:, :length]
 
-    global_query = jnp.take_along_axis(global_qkv[0], slots[:, :, None, None], axis=1)
+    start = _global_query_start(local_qkv, global_qkv)
+    query_rows = jnp.clip(slots - start, 0, global_qkv[0].shape[1] - 1)  # unused slots: any row
+    global_query = jnp.take_along_axis(global_qkv[0], query_rows[:, :, None, None], axis=1)
     global_out = dot_product_attention(global_query, *global_qkv[1:], masks.global_query_keys[:, None, :])
     rows = jnp.where(slot_valid, slots, length)  # unused slots scatter out of range and are dropped
     scattered = jnp.zeros_like(local).at[jnp.arange(batch)[:, None], rows].set(global_out, mode="drop")

@@ -30,27 +30,27 @@ class EncoderSelfAttention(nn.Module):
     config: EmmaConfig
     dtype: Dtype
     param_dtype: Dtype
+    text_length: int  # the last positions: the only ones that can be global
     impl: str = "dense"
-    max_global_tokens: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, masks: attention.EncoderMasks, attention_window: jax.Array) -> jax.Array:
         cfg = self.config
         kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype)
-        project = lambda name: head_projection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(x)
+        project = lambda name, h: head_projection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(h)
         scale = cfg.encoder_head_dim**-0.5
 
-        def qkv(names):
-            q, k, v = (project(name) for name in names)
+        def qkv(names, query_source):
+            q, k, v = project(names[0], query_source), project(names[1], x), project(names[2], x)
             return q * scale, k, v  # the bias is added before scaling, as in the original
 
         out = attention.longformer_attention(
-            qkv(LOCAL_PROJECTIONS),
-            qkv(GLOBAL_PROJECTIONS),
+            qkv(LOCAL_PROJECTIONS, x),
+            qkv(GLOBAL_PROJECTIONS, x[:, -self.text_length :]),  # global tokens are text tokens
             masks,
             attention_window,
             impl=self.impl,
-            max_global_tokens=self.max_global_tokens,
+            max_global_tokens=self.text_length,
         )
         return output_projection(cfg.d_model, name="output", **kw)(out)
 
@@ -62,8 +62,8 @@ class EncoderLayer(nn.Module):
     dtype: Dtype
     param_dtype: Dtype
     deterministic: bool
+    text_length: int
     attention_impl: str = "dense"
-    max_global_tokens: int | None = None
     static_window: int | None = None  # overrides the scanned per-layer window (banded needs it static)
 
     @nn.compact
@@ -72,7 +72,7 @@ class EncoderLayer(nn.Module):
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
         window = attention_window if self.static_window is None else self.static_window
-        attn = EncoderSelfAttention(cfg, impl=self.attention_impl, max_global_tokens=self.max_global_tokens, name="self_attn", **kw)
+        attn = EncoderSelfAttention(cfg, text_length=self.text_length, impl=self.attention_impl, name="self_attn", **kw)
         h = attn(x, masks, window)
         x = layer_norm(eps=cfg.layer_norm_eps, name="self_attn_layer_norm", **kw)(x + dropout(h))
         h = feed_forward(
@@ -136,7 +136,7 @@ class Encoder(nn.Module):
         layer_kw = dict(
             deterministic=deterministic,
             attention_impl=self.attention_impl,
-            max_global_tokens=text_length,  # only text tokens are global
+            text_length=text_length,
             **kw,
         )
         if self.scan_layers:

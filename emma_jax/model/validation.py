@@ -58,7 +58,14 @@ def validate_inputs(config: EmmaConfig, inputs: Mapping[str, Any]) -> None:
             f"attention_mask: expected (B, S) = {(b, s)} or (B, S, S) = {(b, s, s)} with "
             f"S = {f} scene + {n} object + {l} text tokens, got {mask.shape}"
         )
-    _check_shape(problems, "global_attention_mask", arrays["global_attention_mask"], (b, s))
+    global_mask = arrays["global_attention_mask"]
+    _check_shape(problems, "global_attention_mask", global_mask, (b, s))
+    if global_mask.shape == (b, s) and np.any(global_mask[:, : f + n]):
+        rows = np.flatnonzero(np.any(global_mask[:, : f + n], axis=1)).tolist()
+        problems.append(
+            f"global_attention_mask: only text tokens (the last {l} positions) may be global, "
+            f"rows {rows[:5]} mark scene or object positions"
+        )
     if text.shape[1] > config.max_encoder_position_embeddings:
         problems.append(f"language_token_ids: at most {config.max_encoder_position_embeddings} tokens, got {l}")
 
