@@ -40,30 +40,58 @@ def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtyp
     )
 
 
-def head_projection(num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.DenseGeneral:
+class HeadProjection(nn.Module):
+    """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim).
+
+    Computed as one (…, D) x (D, heads·head_dim) matmul: XLA:CPU runs the equivalent
+    multi-dimensional `dot_general` (nn.DenseGeneral) up to 2x slower on small batches.
+    """
+
+    num_heads: int
+    head_dim: int
+    std: float
+    dtype: Dtype
+    param_dtype: Dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        shape = (x.shape[-1], self.num_heads, self.head_dim)
+        kernel = self.param("kernel", normal_init(self.std, (EMBED, HEADS, KV)), shape, self.param_dtype)
+        bias = self.param("bias", zeros_init((HEADS, KV)), shape[1:], self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        out = x @ kernel.reshape(shape[0], -1) + bias.reshape(-1)
+        return out.reshape(x.shape[:-1] + shape[1:])
+
+
+class OutputProjection(nn.Module):
+    """(heads, head_dim) -> D: the attention output projection, kernel (heads, head_dim, D).
+
+    One (…, heads·head_dim) x (heads·head_dim, D) matmul, for the reason `HeadProjection` gives.
+    """
+
+    features: int
+    std: float
+    dtype: Dtype
+    param_dtype: Dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        shape = x.shape[-2:] + (self.features,)
+        kernel = self.param("kernel", normal_init(self.std, (HEADS, KV, EMBED)), shape, self.param_dtype)
+        bias = self.param("bias", zeros_init((EMBED,)), (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        flat = x.reshape(x.shape[:-2] + (shape[0] * shape[1],))
+        return flat @ kernel.reshape(-1, self.features) + bias
+
+
+def head_projection(num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> HeadProjection:
     """D -> (heads, head_dim): a query, key or value projection."""
-    return nn.DenseGeneral(
-        (num_heads, head_dim),
-        axis=-1,
-        dtype=dtype,
-        param_dtype=param_dtype,
-        kernel_init=normal_init(std, (EMBED, HEADS, KV)),
-        bias_init=zeros_init((HEADS, KV)),
-        name=name,
-    )
+    return HeadProjection(num_heads, head_dim, std, dtype, param_dtype, name=name)
 
 
-def output_projection(features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.DenseGeneral:
+def output_projection(features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> OutputProjection:
     """(heads, head_dim) -> D: the attention output projection."""
-    return nn.DenseGeneral(
-        features,
-        axis=(-2, -1),
-        dtype=dtype,
-        param_dtype=param_dtype,
-        kernel_init=normal_init(std, (HEADS, KV, EMBED)),
-        bias_init=zeros_init((EMBED,)),
-        name=name,
-    )
+    return OutputProjection(features, std, dtype, param_dtype, name=name)
 
 
 def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
