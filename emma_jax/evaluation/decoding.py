@@ -34,6 +34,7 @@ from emma_jax.model.emma import init_variables
 _NEG_INF = -jnp.inf
 _INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)
 _SELF_CACHE_LEAVES = ("cached_key", "cached_value")
+_BATCHED_CACHE_LEAVES = _SELF_CACHE_LEAVES + ("cross_key", "cross_value")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +193,17 @@ def _reorder_self_cache(cache, rows: jax.Array, batch_axis: int):
     return jax.tree_util.tree_map_with_path(take, cache)
 
 
+def _expand_cache(cache, beams: int, batch_axis: int):
+    """Every row's self- and cross-attention K/V repeated for its `beams` beams."""
+
+    def repeat(path, leaf):
+        if getattr(path[-1], "key", None) in _BATCHED_CACHE_LEAVES:
+            return jnp.repeat(leaf, beams, axis=batch_axis)
+        return leaf
+
+    return jax.tree_util.tree_map_with_path(repeat, cache)
+
+
 class _GreedyState(NamedTuple):
     length: jax.Array  # scalar: the position of the next token
     tokens: jax.Array  # (B, L)
@@ -346,10 +358,10 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     beams = config.num_beams
     batch, prefix_length = prefix.shape
     expand = lambda x: None if x is None else jnp.repeat(x, beams, axis=0)
+    # The prefix step is the same for every beam of a row: run it once per row, then copy.
+    logits, cache = _decode_step(model, params, None, prefix, encoder_states, encoder_mask, cross_mask, config.max_length)
+    logits, cache = expand(logits), _expand_cache(cache, beams, batch_axis)
     encoder_states, encoder_mask, cross_mask = expand(encoder_states), expand(encoder_mask), expand(cross_mask)
-    logits, cache = _decode_step(
-        model, params, None, expand(prefix), encoder_states, encoder_mask, cross_mask, config.max_length
-    )
     tokens = jnp.full((batch, beams, config.max_length), config.pad_token_id, jnp.int32)
     tokens = tokens.at[:, :, :prefix_length].set(prefix[:, None, :])
     state = _BeamState(
