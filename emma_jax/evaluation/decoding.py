@@ -228,7 +228,8 @@ def _greedy_choose(state: _GreedyState, process, cfg: DecodingConfig) -> _Greedy
     """Pick the argmax at `length`, write it, pad rows that had already finished.
 
     As HF's greedy search, the argmax is taken over the processed logits. The token's log-softmax
-    is -log Σ exp(logits - max), bit for bit what `jax.nn.log_softmax` gives at the maximum.
+    is -log Σ exp(logits - max), without the full log-softmax array (within 1 ulp of
+    `jax.nn.log_softmax` at the maximum).
     """
     logits = process(state.logits, state.length)
     best, top = _first_argmax(logits)
