@@ -43,8 +43,7 @@ def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtyp
 class HeadProjection(nn.Module):
     """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim).
 
-    Computed as one (…, D) x (D, heads·head_dim) matmul: XLA:CPU runs the equivalent
-    multi-dimensional `dot_general` (nn.DenseGeneral) up to 2x slower on small batches.
+    Computed as one (…, D) x (D, heads·head_dim) matmul, as `OutputProjection`.
     """
 
     num_heads: int
@@ -66,7 +65,8 @@ class HeadProjection(nn.Module):
 class OutputProjection(nn.Module):
     """(heads, head_dim) -> D: the attention output projection, kernel (heads, head_dim, D).
 
-    One (…, heads·head_dim) x (heads·head_dim, D) matmul, for the reason `HeadProjection` gives.
+    Computed as one (…, heads·head_dim) x (heads·head_dim, D) matmul: in the decoding loop
+    XLA:CPU ran `nn.DenseGeneral`'s two-axis `dot_general` 1.8x slower (65 vs 35 µs at batch 16).
     """
 
     features: int
@@ -82,16 +82,6 @@ class OutputProjection(nn.Module):
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         flat = x.reshape(x.shape[:-2] + (shape[0] * shape[1],))
         return flat @ kernel.reshape(-1, self.features) + bias
-
-
-def head_projection(num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> HeadProjection:
-    """D -> (heads, head_dim): a query, key or value projection."""
-    return HeadProjection(num_heads, head_dim, std, dtype, param_dtype, name=name)
-
-
-def output_projection(features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> OutputProjection:
-    """(heads, head_dim) -> D: the attention output projection."""
-    return OutputProjection(features, std, dtype, param_dtype, name=name)
 
 
 def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 
 from emma_jax.configs import EmmaConfig
 from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
@@ -304,6 +305,11 @@ def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[st
     return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
 
 
+# The parameter norm is logged, not used by the step: computed at log time, it costs one read of
+# the parameters per log instead of one per step (about 1% of an emma-base step).
+_param_norm = jax.jit(optax.global_norm)
+
+
 def _first_nonfinite(steps: list[int], losses: np.ndarray) -> int | None:
     bad = np.flatnonzero(~np.isfinite(losses))
     return steps[bad[0]] if len(bad) else None
@@ -393,7 +399,7 @@ def train(
             "train/loss": float(last["loss"]),
             "train/learning_rate": float(last["learning_rate"]),
             "train/grad_norm": float(last["grad_norm"]),
-            "train/param_norm": float(last["param_norm"]),
+            "train/param_norm": float(_param_norm(host_state(setup, state).params)),
             "train/steps_per_s": steps_per_s,
             "train/examples_per_s": steps_per_s * t.batch_size,
             "train/tokens": float(last["tokens"]),

@@ -93,7 +93,6 @@ def train_step(
         "examples": terms.normaliser,
         "tokens": terms.num_tokens,
         "grad_norm": optax.global_norm(optimizer.trainable(grads)),
-        "param_norm": optax.global_norm(params),
         "learning_rate": optimizer.schedule(state.step),
     }
     new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
