@@ -112,17 +112,22 @@ def random_temporal_mask(rng, batch, length, text_start):
     return mask.astype(np.int32), is_global
 
 
-@pytest.mark.parametrize("window, length", [(128, 300), (6, 61), (40, 300)])
-@pytest.mark.parametrize("mask_dims", [2, 3])
-def test_banded_attention_equals_dense(window, length, mask_dims):
-    rng = np.random.default_rng(window + length + mask_dims)
-    batch, text_start = 2, length - 25
+def random_masks(rng, batch, length, text_start, mask_dims):
+    """Encoder masks from a random 2-D layout or a random 3-D temporal mask."""
     if mask_dims == 2:
         real, is_global = layout(batch, length, text_start, rng)
         attention_mask = real.astype(np.int32)
     else:
         attention_mask, is_global = random_temporal_mask(rng, batch, length, text_start)
-    masks = encoder_masks(jnp.asarray(attention_mask), jnp.asarray(is_global, jnp.int32))
+    return encoder_masks(jnp.asarray(attention_mask), jnp.asarray(is_global, jnp.int32))
+
+
+@pytest.mark.parametrize("window, length", [(128, 300), (6, 61), (40, 300)])
+@pytest.mark.parametrize("mask_dims", [2, 3])
+def test_banded_attention_equals_dense(window, length, mask_dims):
+    rng = np.random.default_rng(window + length + mask_dims)
+    batch, text_start = 2, length - 25
+    masks = random_masks(rng, batch, length, text_start, mask_dims)
     local, global_ = random_qkv(rng, batch, length), random_qkv(rng, batch, length)
     dense = longformer_attention(local, global_, masks, window, impl="dense")
     banded = longformer_attention(local, global_, masks, window, impl="banded", max_global_tokens=length - text_start)
@@ -136,12 +141,7 @@ def test_global_queries_of_the_text_segment_alone_give_the_same_result(impl, mas
     rng = np.random.default_rng(7 + mask_dims)
     batch, length, window = 3, 90, 16
     text_start = length - 30
-    if mask_dims == 2:
-        real, is_global = layout(batch, length, text_start, rng)
-        attention_mask = real.astype(np.int32)
-    else:
-        attention_mask, is_global = random_temporal_mask(rng, batch, length, text_start)
-    masks = encoder_masks(jnp.asarray(attention_mask), jnp.asarray(is_global, jnp.int32))
+    masks = random_masks(rng, batch, length, text_start, mask_dims)
     local, global_ = random_qkv(rng, batch, length), random_qkv(rng, batch, length)
     text_query = (global_[0][:, text_start:],) + tuple(global_[1:])
     kw = dict(impl=impl, max_global_tokens=length - text_start)

@@ -216,8 +216,8 @@ class _GreedyState(NamedTuple):
 def _first_argmax(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(first index of the maximum, the maximum) over the last axis of (N, V).
 
-    Two plain reductions: XLA:CPU runs `jnp.argmax`'s index-carrying reduction several times
-    slower (0.34 of a 4 ms emma-small step at batch 16). A row without a maximum (NaN) gives V - 1.
+    Two plain reductions: XLA:CPU runs `jnp.argmax`'s index-carrying reduction about twice as
+    slowly (0.34 ms of a 4 ms emma-small step at batch 16). A row without a maximum (NaN) gives V - 1.
     """
     top = jnp.max(x, axis=-1)
     positions = jnp.arange(x.shape[-1], dtype=jnp.int32)

@@ -305,8 +305,8 @@ def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[st
     return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
 
 
-# The parameter norm is logged, not used by the step: computed at log time, it costs one read of
-# the parameters per log instead of one per step (about 1% of an emma-base step).
+# The parameter norm is only logged, so the loop computes it at log time: one read of the
+# parameters per log instead of one per step.
 _param_norm = jax.jit(optax.global_norm)
 
 
