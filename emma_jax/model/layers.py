@@ -28,16 +28,38 @@ def zeros_init(axes: Sequence[str]):
     return nn.with_logical_partitioning(nn.initializers.zeros_init(), tuple(axes))
 
 
-def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.Dense:
-    """A Linear layer (kernel (in, out) = torch weight.T) with named axes."""
-    return nn.Dense(
-        features,
-        dtype=dtype,
-        param_dtype=param_dtype,
-        kernel_init=normal_init(std, (in_axis, out_axis)),
-        bias_init=zeros_init((out_axis,)),
-        name=name,
-    )
+def flat_matmul(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """(…, K) x (K, N) as one 2-D matmul.
+
+    With the leading axes folded into one, the weight gradient is a plain (K, M) x (M, N) dot.
+    Given the 3-D form, XLA:CPU instead transposed the output gradient inside the fusion that
+    computes it (layer-norm and dropout backward), which ran at about 0.3 GB/s.
+    """
+    out = x.reshape(-1, x.shape[-1]) @ kernel
+    return out.reshape(x.shape[:-1] + kernel.shape[-1:])
+
+
+class Dense(nn.Module):
+    """A Linear layer, kernel (in, out) = torch weight.T, with named axes (as `nn.Dense`)."""
+
+    features: int
+    in_axis: str
+    out_axis: str
+    std: float
+    dtype: Dtype
+    param_dtype: Dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", normal_init(self.std, (self.in_axis, self.out_axis)), (x.shape[-1], self.features), self.param_dtype)
+        bias = self.param("bias", zeros_init((self.out_axis,)), (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        return flat_matmul(x, kernel) + bias
+
+
+def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> Dense:
+    """A `Dense` layer with the given logical axes."""
+    return Dense(features, in_axis, out_axis, std=std, dtype=dtype, param_dtype=param_dtype, name=name)
 
 
 class HeadProjection(nn.Module):
@@ -58,7 +80,7 @@ class HeadProjection(nn.Module):
         kernel = self.param("kernel", normal_init(self.std, (EMBED, HEADS, KV)), shape, self.param_dtype)
         bias = self.param("bias", zeros_init((HEADS, KV)), shape[1:], self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        out = x @ kernel.reshape(shape[0], -1) + bias.reshape(-1)
+        out = flat_matmul(x, kernel.reshape(shape[0], -1)) + bias.reshape(-1)
         return out.reshape(x.shape[:-1] + shape[1:])
 
 
@@ -81,7 +103,7 @@ class OutputProjection(nn.Module):
         bias = self.param("bias", zeros_init((EMBED,)), (self.features,), self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         flat = x.reshape(x.shape[:-2] + (shape[0] * shape[1],))
-        return flat @ kernel.reshape(-1, self.features) + bias
+        return flat_matmul(flat, kernel.reshape(-1, self.features)) + bias
 
 
 def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
