@@ -8,6 +8,7 @@ import pytest
 
 from emma_jax.training.optimizer import (
     OptimizerConfig,
+    clip_by_global_norm_as_torch,
     decay_mask,
     learning_rate_schedule,
     make_optimizer,
@@ -106,9 +107,21 @@ def test_adamw_step_matches_torch_formula_with_clipping():
     new = optax.apply_updates(params, updates)
     for path, decays in ((("w",), True), (("b", "bias"), False)):
         p = np.asarray(params[path[0]] if len(path) == 1 else params["b"]["bias"], np.float64)
-        g = np.asarray(grads[path[0]] if len(path) == 1 else grads["b"]["bias"], np.float64) / 13.0
+        g = np.asarray(grads[path[0]] if len(path) == 1 else grads["b"]["bias"], np.float64) / (13.0 + 1e-6)
         m, v = 0.1 * g, 0.001 * g * g
         adam = (m / 0.1) / (np.sqrt(v / 0.001) + eps)
         want = p * (1 - lr * wd * decays) - lr * adam  # torch: decay, then the Adam step
         got = np.asarray(new[path[0]] if len(path) == 1 else new["b"]["bias"])
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
+def test_clipping_is_torchs_formula_with_its_epsilon():
+    """g · min(1, max_norm / (norm + 1e-6)); optax's divide would give half, not a third, here."""
+    grads = {"a": jnp.asarray([1.2e-6, 0.0]), "b": jnp.asarray([1.6e-6])}  # norm 2e-6
+    clip = clip_by_global_norm_as_torch(1e-6)
+    clipped, _ = clip.update(grads, clip.init(grads))
+    for name in grads:
+        np.testing.assert_allclose(clipped[name], np.asarray(grads[name]) / 3.0, rtol=1e-5)
+    small = {"a": jnp.asarray([0.3, -0.4])}  # norm 0.5 < 1: unchanged, bit for bit
+    unchanged, _ = clip_by_global_norm_as_torch(1.0).update(small, optax.EmptyState())
+    np.testing.assert_array_equal(unchanged["a"], small["a"])

@@ -120,6 +120,21 @@ def zero_frozen_entries(vocab_size: int | None, pad_token_id: int, freeze_pad_ro
     return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
 
 
+def clip_by_global_norm_as_torch(max_norm: float) -> optax.GradientTransformation:
+    """`torch.nn.utils.clip_grad_norm_`: every gradient times min(1, max_norm / (norm + 1e-6)).
+
+    A multiply by one scalar, where optax's `clip_by_global_norm` divides: XLA fuses the multiply
+    into the AdamW moment updates, while the divide took a pass over all gradients of its own.
+    """
+
+    def update_fn(updates, state, params=None):
+        del params
+        scale = jnp.minimum(1.0, max_norm / (optax.global_norm(updates) + 1e-6))
+        return jax.tree_util.tree_map(lambda g: g * scale.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
+
+
 class Optimizer(NamedTuple):
     """tx: the optax chain; schedule: step -> learning rate; trainable: grads with frozen entries zeroed."""
 
@@ -144,5 +159,5 @@ def make_optimizer(config: OptimizerConfig) -> Optimizer:
         weight_decay=config.weight_decay,
         mask=lambda params: decay_mask(params, config.decay_mask),
     )
-    tx = optax.chain(freeze, optax.clip_by_global_norm(config.clip_norm), adamw, freeze)
+    tx = optax.chain(freeze, clip_by_global_norm_as_torch(config.clip_norm), adamw, freeze)
     return Optimizer(tx, schedule, lambda grads: freeze.update(grads, optax.EmptyState())[0])
