@@ -1,6 +1,7 @@
 """Decoding speed: new tokens per second of jitted greedy and beam search, compile time apart.
 
     python launch/benchmark_decoding.py --models=emma-small,emma-base --repeats=5
+    python launch/benchmark_decoding.py --dtypes=float32,bfloat16
 
 Each case decodes `--new_tokens` tokens per row (min_length = max_length, so no row stops
 early) from random weights, on inputs of one frame (scene + `--objects` objects) and
@@ -11,6 +12,9 @@ call, and the fastest (`tokens_per_s_best`, the least disturbed by other load).
 minus the median call that generates one token (encoder, cache prefill and one step). Prints one
 JSON line per case and, with --output, writes them all to a JSON file.
 
+`--dtypes` times each compute dtype on the same float32 parameters (`generate` casts the weight
+matrices to the compute dtype once per call).
+
 `roofline_tokens_per_s` (batch 1, greedy) bounds any implementation on this machine: every
 step must read the decoder weights it uses (all decoder parameters but the cross-attention
 key/value projections, which run once, plus the tied output embedding), and the bound is one
@@ -20,6 +24,7 @@ step per median time of a jitted matrix-vector product over that many float32 by
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import statistics
@@ -28,6 +33,7 @@ import time
 from absl import app, flags
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax.linen import meta
 
@@ -44,6 +50,7 @@ flags.DEFINE_integer("new_tokens", 20, "tokens generated per row")
 flags.DEFINE_integer("objects", 36, "objects in the one frame")
 flags.DEFINE_integer("text_tokens", 40, "text tokens")
 flags.DEFINE_integer("repeats", 5, "timed calls after the compiling one")
+flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time (parameters stay float32)")
 flags.DEFINE_string("output", None, "JSON file for the results")
 
 
@@ -138,16 +145,16 @@ def main(argv):
     del argv
     results = []
     for name in FLAGS.models:
-        model = Emma(get_preset(name))
-        params = jax.device_put(random_params(model))
+        params = jax.device_put(random_params(Emma(get_preset(name))))
         weight_bytes = step_weight_bytes(params)
         roofline = {"model": name, "step_weight_mb": round(weight_bytes / 1e6, 1),
                     "roofline_tokens_per_s": round(roofline_tokens_per_s(weight_bytes), 1)}  # fmt: skip
         print(json.dumps(roofline), flush=True)
         results.append(roofline)
-        for case in FLAGS.cases:
+        for dtype, case in itertools.product(FLAGS.dtypes, FLAGS.cases):
+            model = Emma(get_preset(name), dtype=jnp.dtype(dtype))
             batch_size, beams = (int(v) for v in case.split("x"))
-            result = {"model": name, **time_case(model, params, batch_size, beams)}
+            result = {"model": name, "dtype": dtype, **time_case(model, params, batch_size, beams)}
             result["load_average_1m"] = round(os.getloadavg()[0], 2)
             print(json.dumps(result), flush=True)
             results.append(result)

@@ -362,3 +362,12 @@ def test_golden_weights_cached_equals_uncached(golden_dir, case, num_beams):
     else:
         expected, _ = reference_beam(logits_fn, prefix, max_length, num_beams, min_length=max_length)
     np.testing.assert_array_equal(out, expected)
+
+
+def test_bfloat16_greedy_equals_uncached_bfloat16(tiny):
+    """bf16 compute: weights cast once per call give the tokens of the uncached bf16 model."""
+    _, params, batch = tiny
+    model = Emma(CONFIG, dtype=jnp.bfloat16)
+    out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH))
+    reference = reference_greedy(full_logits_fn(model, params, batch, LENGTH), start_prefix(3), LENGTH)
+    np.testing.assert_array_equal(np.asarray(out.tokens), reference)

@@ -149,3 +149,37 @@ def test_valid_inputs_pass_and_all_problems_are_listed(batch):
     with pytest.raises(ValueError) as error:
         validate_inputs(CONFIG, bad)
     assert "visual_token_ids" in str(error.value) and "object_features" in str(error.value)
+
+
+def test_flat_matmul_accumulates_bfloat16_in_float32():
+    """bf16 operands, a float32 dot (the form XLA:CPU runs on AMX), one rounding of the sum.
+
+    Summed in bf16, the 256 products of (1 + 2^-7)^2 would lose most of their fractions.
+    """
+    from emma_jax.model.layers import flat_matmul
+
+    x = jnp.full((2, 3, 256), 1.0 + 2.0**-7, jnp.bfloat16)
+    kernel = jnp.full((256, 4), 1.0 + 2.0**-7, jnp.bfloat16)
+    lowered = jax.jit(flat_matmul).lower(x, kernel).as_text()
+    assert "(tensor<6x256xbf16>, tensor<256x4xbf16>) -> tensor<6x4xf32>" in lowered
+    exact = (x.astype(jnp.float32).reshape(6, 256) @ kernel.astype(jnp.float32)).astype(jnp.bfloat16)
+    np.testing.assert_array_equal(np.asarray(flat_matmul(x, kernel), np.float32).reshape(6, 4), np.asarray(exact, np.float32))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_flat_matmul_gradients_are_the_plain_matmuls(dtype):
+    from emma_jax.model.layers import flat_matmul
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, 5, 8)), dtype)
+    kernel = jnp.asarray(rng.normal(size=(8, 3)), dtype)
+    cotangent = jnp.asarray(rng.normal(size=(2, 5, 3)), dtype)
+    _, vjp = jax.vjp(flat_matmul, x, kernel)
+    grad_x, grad_kernel = vjp(cotangent)
+    f32 = lambda a: np.asarray(a, np.float32)
+    want_x = f32(cotangent) @ f32(kernel).T
+    want_kernel = f32(x).reshape(10, 8).T @ f32(cotangent).reshape(10, 3)
+    assert grad_x.dtype == dtype and grad_kernel.dtype == dtype
+    tol = 1e-6 if dtype == jnp.float32 else 2**-8  # bf16: one rounding of the float32 result
+    np.testing.assert_allclose(f32(grad_x), want_x, rtol=tol, atol=tol)
+    np.testing.assert_allclose(f32(grad_kernel), want_kernel, rtol=tol, atol=tol)

@@ -399,8 +399,21 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
 
 
+def _matrices_in_compute_dtype(params, dtype):
+    """Float parameters of two or more axes cast to `dtype` once, not in every decoding step.
+
+    The model casts each of them to its compute dtype before use, so values are unchanged;
+    vectors (biases, layer-norm scales) stay as stored.
+    """
+    def cast(x):
+        return x.astype(dtype) if x.ndim >= 2 and jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return jax.tree.map(cast, params)
+
+
 @functools.partial(jax.jit, static_argnames=("model", "config", "prefix_length", "search"))
 def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, *, config, prefix_length, search):
+    params = _matrices_in_compute_dtype(params, model.dtype)
     encoder_states = _encode(model, params, inputs)
     encoder_mask = inputs["attention_mask"]
     if encoder_mask.ndim == 3:

@@ -81,7 +81,7 @@ def heads_first_attention(query: jax.Array, key: jax.Array, value: jax.Array, al
     """
     scores = jnp.einsum("bhqd,bhkd->bhqk", query, key, preferred_element_type=jnp.float32)
     probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
-    return jnp.einsum("bhqk,bhkd->bhqd", probs, value)
+    return jnp.einsum("bhqk,bhkd->bhqd", probs, value, preferred_element_type=jnp.float32).astype(value.dtype)
 
 
 def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
@@ -202,8 +202,9 @@ def _banded_longformer(local_qkv, global_qkv, masks, attention_window: int, max_
         axis=-1,
     )
     probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
-    local = jnp.einsum("bhnqg,bghd->bnqhd", probs[..., :max_global_tokens], global_value)
-    local = local + jnp.einsum("bhnqk,bnkhd->bnqhd", probs[..., max_global_tokens:], value_band)
+    local = jnp.einsum("bhnqg,bghd->bnqhd", probs[..., :max_global_tokens], global_value, preferred_element_type=jnp.float32)
+    local = local + jnp.einsum("bhnqk,bnkhd->bnqhd", probs[..., max_global_tokens:], value_band, preferred_element_type=jnp.float32)
+    local = local.astype(value.dtype)
     local = local.reshape(batch, num_blocks * block, heads, head_dim)[:, :length]
 
     start = _global_query_start(local_qkv, global_qkv)

@@ -29,14 +29,39 @@ def zeros_init(axes: Sequence[str]):
 
 
 def flat_matmul(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """(…, K) x (K, N) as one 2-D matmul.
+    """(…, K) x (K, N) as one 2-D matmul accumulated in float32, output in x's dtype.
 
     With the leading axes folded into one, the weight gradient is a plain (K, M) x (M, N) dot.
     Given the 3-D form, XLA:CPU instead transposed the output gradient inside the fusion that
     computes it (layer-norm and dropout backward), which ran at about 0.3 GB/s.
     """
-    out = x.reshape(-1, x.shape[-1]) @ kernel
+    out = _matmul(x.reshape(-1, x.shape[-1]), kernel)
     return out.reshape(x.shape[:-1] + kernel.shape[-1:])
+
+
+@jax.custom_vjp
+def _matmul(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """x @ kernel with a float32 result cast back to x's dtype.
+
+    XLA:CPU runs a bf16 x bf16 -> f32 dot on AMX, about 5x its float32 rate, but converts a
+    bf16-output dot to float32. The custom VJP keeps both gradient dots on operands of the
+    compute dtype; JAX's own rule would pair float32 cotangents with bf16 operands.
+    """
+    return jnp.dot(x, kernel, preferred_element_type=jnp.float32).astype(x.dtype)
+
+
+def _matmul_fwd(x: jax.Array, kernel: jax.Array):
+    return _matmul(x, kernel), (x, kernel)
+
+
+def _matmul_bwd(residuals, grad: jax.Array):
+    x, kernel = residuals
+    grad_x = jnp.dot(grad, kernel.T, preferred_element_type=jnp.float32).astype(x.dtype)
+    grad_kernel = jnp.dot(x.T, grad, preferred_element_type=jnp.float32).astype(kernel.dtype)
+    return grad_x, grad_kernel
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
 class Dense(nn.Module):
