@@ -399,7 +399,7 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
 
 
-def _matrices_in_compute_dtype(params, dtype):
+def _matrices_in_compute_dtype(params: Any, dtype: Any) -> Any:
     """Float parameters of two or more axes cast to `dtype` once, not in every decoding step.
 
     The model casts each of them to its compute dtype before use, so values are unchanged;

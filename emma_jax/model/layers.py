@@ -82,11 +82,6 @@ class Dense(nn.Module):
         return flat_matmul(x, kernel) + bias
 
 
-def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> Dense:
-    """A `Dense` layer with the given logical axes."""
-    return Dense(features, in_axis, out_axis, std=std, dtype=dtype, param_dtype=param_dtype, name=name)
-
-
 class HeadProjection(nn.Module):
     """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim).
 
@@ -202,6 +197,6 @@ def feed_forward(
 ) -> jax.Array:
     """fc2(gelu(fc1 x)); call inside a compact method, so `fc1`/`fc2` belong to the caller."""
     kw = dict(std=std, dtype=dtype, param_dtype=param_dtype)
-    h = gelu(dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
+    h = gelu(Dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
     h = ExampleDropout(activation_dropout)(h, example_ids, deterministic)
-    return dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)
+    return Dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)
