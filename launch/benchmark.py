@@ -5,8 +5,9 @@ python launch/benchmark.py --presets=emma-small --dtypes=float32 --steps=5
 
 Shape (the issue's): batch 8, 2 frames x (1 scene + 36 objects) visual tokens, 40 text tokens,
 20 target tokens. Each (preset, dtype) runs in a fresh subprocess so that its peak memory (max
-RSS on CPU, the allocator's peak on accelerators) and its page faults per step are its own. Utilisation = the step's FLOPs
-(XLA cost analysis) per second / the best matmul FLOP rate measured in the same run.
+RSS on CPU, the allocator's peak on accelerators) and its page faults per step are its own.
+Utilisation = the step's FLOPs (XLA cost analysis) per second / the best matmul FLOP rate
+measured in the same run.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from flax import linen as nn
 
 from emma_jax.configs import EmmaConfig
 from emma_jax.model.attention import cached_attention, dot_product_attention
-from emma_jax.model.layers import ExampleDropout, HeadProjection, OutputProjection, PositionTable, feed_forward, layer_norm
+from emma_jax.model.layers import ExampleDropout, PositionTable, feed_forward, head_projection, layer_norm, output_projection
 
 Dtype = Any
 
@@ -36,7 +36,7 @@ class DecoderAttention(nn.Module):
         cfg = self.config
         kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype)
         heads, head_dim = cfg.decoder_attention_heads, cfg.decoder_head_dim
-        project = lambda name, h: HeadProjection(heads, head_dim, name=name, **kw)(h)
+        project = lambda name, h: head_projection(heads, head_dim, name=name, **kw)(h)
         query = project("q_proj", y) * head_dim**-0.5
         keys_from = keys_from if self.is_cross_attention else y
         if not self.decode:
@@ -47,7 +47,7 @@ class DecoderAttention(nn.Module):
         else:
             key, value = self._append_to_cache(project("k_proj", y), project("v_proj", y), cache_index)
             out = cached_attention(query, key, value, allowed)
-        return OutputProjection(cfg.d_model, name="out_proj", **kw)(out)
+        return output_projection(cfg.d_model, name="out_proj", **kw)(out)
 
     def _cached_cross_key_value(self, project, encoder_states):
         """Encoder keys/values, projected on the first decoding call and cached (B, H, S, dh)."""

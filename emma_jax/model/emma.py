@@ -20,7 +20,7 @@ from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.model.decoder import Decoder
 from emma_jax.model.encoder import Encoder
-from emma_jax.model.layers import EMBED, VOCAB, Dense, ExampleDropout, layer_norm, zeros_init
+from emma_jax.model.layers import EMBED, VOCAB, ExampleDropout, dense, layer_norm, zeros_init
 
 Dtype = Any
 
@@ -60,7 +60,7 @@ class VisualEmbedding(nn.Module):
     def __call__(self, features, added_embeds, example_ids, deterministic):
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        x = Dense(cfg.d_model, self.features_axis, EMBED, std=cfg.init_std, name="obj_embedding", **kw)(features)
+        x = dense(cfg.d_model, self.features_axis, EMBED, std=cfg.init_std, name="obj_embedding", **kw)(features)
         x = layer_norm(eps=cfg.layer_norm_eps, name="layer_norm", **kw)(x + added_embeds)
         return ExampleDropout(cfg.dropout)(x, example_ids, deterministic)
 
@@ -84,7 +84,7 @@ class Emma(nn.Module):
             vocab, cfg.d_model, embedding_init=_word_embedding_init(cfg.init_std, cfg.pad_token_id), **kw
         )
         self.final_logits_bias = self.param("final_logits_bias", zeros_init((VOCAB,)), (vocab,), self.param_dtype)
-        self.image_position_projection = Dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, **kw)
+        self.image_position_projection = dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, **kw)
         self.scene_embeddings = VisualEmbedding(cfg, "scene_features", **kw)
         self.object_embeddings = VisualEmbedding(cfg, "object_features", **kw)
         stack_kw = dict(scan_layers=self.scan_layers, remat=self.remat, **kw)

@@ -10,7 +10,7 @@ from flax import linen as nn
 
 from emma_jax.configs import EmmaConfig
 from emma_jax.model import attention
-from emma_jax.model.layers import ExampleDropout, HeadProjection, OutputProjection, PositionTable, feed_forward, layer_norm
+from emma_jax.model.layers import ExampleDropout, PositionTable, feed_forward, head_projection, layer_norm, output_projection
 
 Dtype = Any
 LOCAL_PROJECTIONS = ("query", "key", "value")
@@ -30,7 +30,7 @@ class EncoderSelfAttention(nn.Module):
     def __call__(self, x: jax.Array, masks: attention.EncoderMasks, attention_window: jax.Array) -> jax.Array:
         cfg = self.config
         kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype)
-        project = lambda name, h: HeadProjection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(h)
+        project = lambda name, h: head_projection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(h)
         scale = cfg.encoder_head_dim**-0.5
 
         def qkv(names, query_source):
@@ -45,7 +45,7 @@ class EncoderSelfAttention(nn.Module):
             impl=self.impl,
             max_global_tokens=self.text_length,
         )
-        return OutputProjection(cfg.d_model, name="output", **kw)(out)
+        return output_projection(cfg.d_model, name="output", **kw)(out)
 
 
 class EncoderLayer(nn.Module):

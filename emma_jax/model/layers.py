@@ -64,66 +64,48 @@ def _matmul_bwd(residuals, grad: jax.Array):
 _matmul.defvjp(_matmul_fwd, _matmul_bwd)
 
 
-class Dense(nn.Module):
-    """A Linear layer, kernel (in, out) = torch weight.T, with named axes (as `nn.Dense`)."""
+class Projection(nn.Module):
+    """The last axes of x that the kernel's leading axes name -> `features`, plus a bias.
 
-    features: int
-    in_axis: str
-    out_axis: str
-    std: float
-    dtype: Dtype
-    param_dtype: Dtype
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        kernel = self.param("kernel", normal_init(self.std, (self.in_axis, self.out_axis)), (x.shape[-1], self.features), self.param_dtype)
-        bias = self.param("bias", zeros_init((self.out_axis,)), (self.features,), self.param_dtype)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        return flat_matmul(x, kernel) + bias
-
-
-class HeadProjection(nn.Module):
-    """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim).
-
-    Computed as one (…, D) x (D, heads·head_dim) matmul, as `OutputProjection`.
+    Kernel (*in, *features) with logical axes `kernel_axes`, bias (*features); computed as one
+    2-D `flat_matmul`. The torch Linear layers (kernel = weight.T) and the attention projections
+    are all this; see `dense`, `head_projection` and `output_projection`.
     """
 
-    num_heads: int
-    head_dim: int
+    features: tuple[int, ...]
+    kernel_axes: tuple[str, ...]
     std: float
     dtype: Dtype
     param_dtype: Dtype
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        shape = (x.shape[-1], self.num_heads, self.head_dim)
-        kernel = self.param("kernel", normal_init(self.std, (EMBED, HEADS, KV)), shape, self.param_dtype)
-        bias = self.param("bias", zeros_init((HEADS, KV)), shape[1:], self.param_dtype)
+        num_in = len(self.kernel_axes) - len(self.features)
+        batch_shape, in_shape = x.shape[: x.ndim - num_in], x.shape[x.ndim - num_in :]
+        kernel = self.param("kernel", normal_init(self.std, self.kernel_axes), in_shape + self.features, self.param_dtype)
+        bias = self.param("bias", zeros_init(self.kernel_axes[num_in:]), self.features, self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        out = flat_matmul(x, kernel.reshape(shape[0], -1)) + bias.reshape(-1)
-        return out.reshape(x.shape[:-1] + shape[1:])
+        flat = flat_matmul(x.reshape(batch_shape + (-1,)), kernel.reshape(-1, bias.size))
+        return (flat + bias.reshape(-1)).reshape(batch_shape + self.features)
 
 
-class OutputProjection(nn.Module):
+def dense(features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> Projection:
+    """A Linear layer: (…, D) -> (…, features), kernel (D, features)."""
+    return Projection((features,), (in_axis, out_axis), std, dtype, param_dtype, name=name)
+
+
+def head_projection(num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> Projection:
+    """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim)."""
+    return Projection((num_heads, head_dim), (EMBED, HEADS, KV), std, dtype, param_dtype, name=name)
+
+
+def output_projection(features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> Projection:
     """(heads, head_dim) -> D: the attention output projection, kernel (heads, head_dim, D).
 
-    Computed as one (…, heads·head_dim) x (heads·head_dim, D) matmul: in the decoding loop
-    XLA:CPU ran `nn.DenseGeneral`'s two-axis `dot_general` 1.8x slower (65 vs 35 µs at batch 16).
+    As one flat matmul: in the decoding loop XLA:CPU ran `nn.DenseGeneral`'s two-axis
+    `dot_general` 1.8x slower (65 vs 35 µs at batch 16).
     """
-
-    features: int
-    std: float
-    dtype: Dtype
-    param_dtype: Dtype
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        shape = x.shape[-2:] + (self.features,)
-        kernel = self.param("kernel", normal_init(self.std, (HEADS, KV, EMBED)), shape, self.param_dtype)
-        bias = self.param("bias", zeros_init((EMBED,)), (self.features,), self.param_dtype)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        flat = x.reshape(x.shape[:-2] + (shape[0] * shape[1],))
-        return flat_matmul(flat, kernel.reshape(-1, self.features)) + bias
+    return Projection((features,), (HEADS, KV, EMBED), std, dtype, param_dtype, name=name)
 
 
 def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
@@ -197,6 +179,6 @@ def feed_forward(
 ) -> jax.Array:
     """fc2(gelu(fc1 x)); call inside a compact method, so `fc1`/`fc2` belong to the caller."""
     kw = dict(std=std, dtype=dtype, param_dtype=param_dtype)
-    h = gelu(Dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
+    h = gelu(dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
     h = ExampleDropout(activation_dropout)(h, example_ids, deterministic)
-    return Dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)
+    return dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)
