@@ -31,7 +31,6 @@ def get_config():
     config.train.eval_every = 500
     config.train.checkpoint_every = 500
     config.optimizer.peak_learning_rate = 1e-3
-    config.optimizer.freeze_pad_row = False  # the resized vocabulary has no padding row
     config.downstream.update(
         downstream_settings(max_frames=2, max_text_tokens=48, max_target_tokens=24, shuffle_objects=True, num_beams=1)
     )

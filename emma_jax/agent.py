@@ -1,9 +1,9 @@
 """One pure step of the DTC agent, what an Alexa Arena client calls once per turn.
 
-`step` routes an instruction with Contextual Routing (its first tokens constrained to
-`<s>`, `<act>|<search>`, a match token), then runs Action Execution on every frame seen so far
-(`<act><one_match>`) or Visual Grounding on each current frame (`<search>`), and returns the
-decision and the decoded action parsed into (action, object, frame index, visual token index).
+`step` routes an instruction with Contextual Routing, then runs Action Execution on every frame
+seen so far (`<act><one_match>`) or Visual Grounding on each current frame (`<search>`), and
+returns the decision and the decoded action parsed into (action, object, frame index, visual
+token index). Decoding is the original agent's API path by default (`AgentConfig`).
 Any other CR outcome (`<no_match>`, `<too_many_matches>`, `<missing_inventory>`) asks the
 client to clarify. Inputs are built exactly as the training examples (emma_jax.data.tasks.downstream)
 and as the original's API input builders: the decoder is prompted with the actions so far.
@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from emma_jax import vocabulary
+from emma_jax.convert.torch_formats import POLICY_HYPER_PARAMETERS
 from emma_jax.data.batch import BatchShape, EncodedExample, collate
 from emma_jax.data.instances import Frame
 from emma_jax.data.sources.simbot import ClarificationQA
@@ -43,12 +44,20 @@ class Policy:
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
-    """Decoding lengths count the start token and the prompt (HF's `max_length`)."""
+    """Decoding as the original agent's API path (reference §7); 1 beam decodes greedily.
+
+    Action execution: beam search, HF's max_length = `action_max_new_tokens` + the prompt's
+    length (the API's 80 + prompt). Grounding, and routing by a combined policy: beam search up
+    to the policy class's `max_generated_text_length` (action 25, combined 80). Routing by a CR
+    policy: its `predict_step`, constrained beam search with its `force_words_ids` (one of the
+    eight `<act>|<search>` x match pairs), `cr_num_beams` beams (at least 2), max_length 8,
+    min_length 1. Lengths are capped at the model's decoder positions.
+    """
 
     max_text_tokens: int = ds.MAX_TEXT_TOKENS
-    routing_max_length: int = 16
-    action_max_new_tokens: int = 24
-    grounding_max_length: int = 12
+    num_beams: int = 5
+    action_max_new_tokens: int = 80
+    cr_num_beams: int = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,9 +97,19 @@ def _batch(examples: Sequence[EncodedExample], max_text_tokens: int) -> dict[str
     return collate(examples, shape)
 
 
-def _generate(policy: Policy, batch, max_length: int, *, prefix=None, allowed=None) -> np.ndarray:
-    cfg = decoding.DecodingConfig(max_length=max_length)
-    out = decoding.generate(policy.model, policy.params, batch, cfg, decoder_prefix=prefix, allowed_tokens=allowed)
+def decoding_config(policy: Policy, max_length: int, num_beams: int, min_length: int = 0) -> decoding.DecodingConfig:
+    """Beam search (greedy for 1 beam) up to `max_length`, capped at the model's decoder positions."""
+    max_length = min(max_length, policy.model.config.max_decoder_position_embeddings)
+    return decoding.DecodingConfig(max_length=max_length, min_length=min(min_length, max_length), num_beams=num_beams)
+
+
+def class_max_length(variant: str) -> int:
+    """The policy class's `max_generated_text_length` (its recipe's generation length)."""
+    return POLICY_HYPER_PARAMETERS[variant]["max_generated_text_length"]
+
+
+def _generate(policy: Policy, batch, config: decoding.DecodingConfig, *, prefix=None, constraint=None) -> np.ndarray:
+    out = decoding.generate(policy.model, policy.params, batch, config, decoder_prefix=prefix, constraint=constraint)
     return np.asarray(out.tokens)
 
 
@@ -108,18 +127,25 @@ def route(
     """CR on the current frames: (route, decoded output, match class, object name)."""
     text = ds.routing_source_text(instruction, inventory)
     batch = _batch([_example(frames, text, tokenizer, ds.ROUTING_TASK, config.max_text_tokens)], config.max_text_tokens)
-    allowed = decoding.allowed_token_mask(
-        policy.model.config.vocab_size, decoding.contextual_routing_first_tokens(policy.variant)
-    )
-    tokens = _generate(policy, batch, config.routing_max_length, allowed=allowed)
+    if policy.variant == "cr":  # SimBotCREmmaPolicy.predict_step
+        beams = max(2, config.cr_num_beams)
+        constraint = decoding.contextual_routing_constraint(policy.model.config.vocab_size, policy.variant)
+        tokens = _generate(policy, batch, decoding_config(policy, class_max_length("cr"), beams, 1), constraint=constraint)
+    else:  # inference_step: the API never sets use_force_word_ids
+        tokens = _generate(policy, batch, decoding_config(policy, class_max_length(policy.variant), config.num_beams))
     output = clean(tokenizer.decode(tokens[0].tolist()))
-    kind, match = routing_decision(output)
     name = output.split(" ", 1)[1].strip() if " " in output else None
+    return route_of(output), output, routing_decision(output)[1], name
+
+
+def route_of(output: str) -> str:
+    """The route a CR output asks for: search, act on one match, or clarify anything else."""
+    kind, match = routing_decision(output)
     if kind == "<search>":
-        return ROUTE_SEARCH, output, match, name
+        return ROUTE_SEARCH
     if kind == "<act>" and match == ds.ONE_MATCH:
-        return ROUTE_ACT, output, match, name
-    return ROUTE_CLARIFY, output, match, name
+        return ROUTE_ACT
+    return ROUTE_CLARIFY
 
 
 def act(
@@ -137,7 +163,7 @@ def act(
     batch = _batch([_example(frames, text, tokenizer, ds.ACTION_TASK, config.max_text_tokens)], config.max_text_tokens)
     prefix = action_prompt_ids(previous_actions, tokenizer, config.max_text_tokens)
     max_length = prefix.shape[1] + config.action_max_new_tokens
-    tokens = _generate(policy, batch, max_length, prefix=prefix)
+    tokens = _generate(policy, batch, decoding_config(policy, max_length, config.num_beams), prefix=prefix)
     actions = split_actions(tokenizer.decode(tokens[0, prefix.shape[1] :].tolist()))
     output = actions[0] if actions else ""
     return output, parse_action(output) if output else None
@@ -149,7 +175,8 @@ def ground(
     """VG on each current frame alone; the first frame with a visual token wins."""
     text = ds.grounding_source_text(instruction, inventory)
     examples = [_example([f], text, tokenizer, ds.GROUNDING_TASK, config.max_text_tokens) for f in frames]
-    tokens = _generate(policy, _batch(examples, config.max_text_tokens), config.grounding_max_length)
+    max_length = class_max_length(policy.variant)
+    tokens = _generate(policy, _batch(examples, config.max_text_tokens), decoding_config(policy, max_length, config.num_beams))
     outputs = [clean(tokenizer.decode(row.tolist())) for row in tokens]
     for index, output in enumerate(outputs, 1):
         parsed = parse_action(f"search {output}") if "<vis_token_" in output else None
@@ -199,5 +226,6 @@ __all__ = [
     "action_prompt_ids",
     "ground",
     "route",
+    "route_of",
     "step",
 ]

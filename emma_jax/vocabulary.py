@@ -36,6 +36,13 @@ CR_TOKENS = (
 STOP_TOKEN = "<stop>"
 
 
+def reserved_token(token_id: int) -> str:
+    """The placeholder at an id that a base vocabulary smaller than BASE_VOCAB_SIZE leaves unused:
+    such a vocabulary keeps the released ids of the variants' tokens (10252, ...), so a token's id
+    is its row in every checkpoint."""
+    return f"<unused_{token_id}>"
+
+
 def vis_token(n: int) -> str:
     """The string of the n-th visual sentinel, n = 1..100."""
     return f"<vis_token_{n}>"

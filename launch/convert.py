@@ -22,7 +22,7 @@ from absl import app, flags, logging
 
 from emma_jax.convert import original
 from emma_jax.convert.torch_formats import POLICIES
-from emma_jax.convert.vocabulary_resize import resize_vocabulary
+from emma_jax.model.params import resize_vocabulary
 
 DIRECTIONS = ("to_original", "from_original")
 
@@ -66,7 +66,8 @@ def main(argv) -> None:
             _INPUT.value, _CONFIG.value, allow_unsafe_pickle=_UNSAFE.value, progress=_progress
         )
         if _RESIZE.value is not None:
-            variables, config = resize_vocabulary(variables, config, _RESIZE.value, seed=_SEED.value)
+            params, config = resize_vocabulary(variables["params"], config, _RESIZE.value, seed=_SEED.value)
+            variables = {"params": params}
         out = original.save_params_checkpoint(_OUTPUT.value, variables, config, source=_INPUT.value)
     _progress(f"wrote {out} in {time.perf_counter() - start:.1f}s")
 

@@ -55,8 +55,8 @@ def main(argv) -> None:
 
     from emma_jax import vocabulary
     from emma_jax.data.tokenizer import load_tokenizer
-    from emma_jax.evaluation import decoding, evaluate
-    from emma_jax.model import Emma
+    from emma_jax.evaluation import evaluate
+    from emma_jax.model import Emma, check_params
     from emma_jax.training import checkpoints
     from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
     from emma_jax.training.run_config import model_config
@@ -68,7 +68,7 @@ def main(argv) -> None:
     model_cfg = model_config(config)
     # Evaluation parameters come back unscanned with exactly vocab_size rows (load_params).
     model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
-    decoding.check_params(params, model)
+    check_params(params, model)
 
     if config.data.source in DOWNSTREAM_SOURCES:
         report, decoding_config = _downstream_report(config, model, params, run_dir, step)

@@ -2,13 +2,14 @@
 
 Overrides: `--config.train.batch_size=64`. Fine-tuning: `--init_checkpoint=PATH` (a workdir of this
 launcher, or an original checkpoint read by the converter), usually with a downstream vocabulary
-(`--config.model.preset=emma-base-action`) and `--config.optimizer.freeze_pad_row=False`. Multi-host: `--coordinator_address=HOST:PORT --num_processes=N
+(`--config.model.preset=emma-base-action`). Multi-host: `--coordinator_address=HOST:PORT --num_processes=N
 --process_id=I` (jax.distributed.initialize); on TPU pods and SLURM, `--distributed` alone.
 A run in an existing workdir resumes from its last complete checkpoint.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 
 from absl import app, flags
@@ -21,9 +22,17 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (conf
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and TensorBoard events.")
 _INIT = flags.DEFINE_string(
     "init_checkpoint", None,
-    "Parameters to start from: a workdir of ours (latest step), or an original checkpoint (.ckpt, .bin, "
-    ".safetensors, HF folder with its config.json). Vocabulary rows are copied; added rows start fresh.",
+    "Parameters to start from (default: the config's downstream.init_checkpoint): a workdir of ours "
+    "(latest step), or an original checkpoint (.ckpt, .bin, .safetensors, HF folder), e.g. what "
+    "launch/convert.py writes. Rows move to this run's vocabulary by token; added tokens start fresh.",
 )
+_INIT_CONFIG = flags.DEFINE_string(
+    "init_config", None,
+    "Model config of an original --init_checkpoint when none is found beside it or in the config folder "
+    "its hyper_parameters name: a config.json, a folder with one, or a preset (emma-base-combined).",
+)
+_UNSAFE = flags.DEFINE_bool("allow_unsafe_pickle", False,
+                            "Unpickle an original --init_checkpoint fully (runs code from the file).")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() (auto-detected cluster).")
 _COORDINATOR = flags.DEFINE_string("coordinator_address", None, "host:port of process 0, for multi-host runs.")
 _NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes of a multi-host run.")
@@ -45,9 +54,13 @@ def main(argv) -> None:
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax and jax are chatty at INFO
     logging.getLogger("emma_jax").setLevel(logging.INFO if jax.process_index() == 0 else logging.WARNING)
 
+    from emma_jax.convert import load_init_checkpoint
     from emma_jax.training import loop
 
-    loop.train(_CONFIG.value, _WORKDIR.value, init_checkpoint=_INIT.value)
+    config = _CONFIG.value
+    path = _INIT.value or config.downstream.init_checkpoint
+    load_init = functools.partial(load_init_checkpoint, path, _INIT_CONFIG.value, allow_unsafe_pickle=_UNSAFE.value)
+    loop.train(config, _WORKDIR.value, load_init=load_init if path else None)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ def main(argv: list[str]) -> None:
         input_sentence_size=_INPUT_SENTENCE_SIZE.value,
         num_threads=_NUM_THREADS.value,
     )
-    print(f"wrote {model_file} ({tokenizer.load_tokenizer(model_file).vocab_size} pieces)")
+    print(f"wrote {model_file} ({tokenizer.load_tokenizer(model_file).num_pieces} pieces)")
 
 
 if __name__ == "__main__":

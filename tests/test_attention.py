@@ -147,7 +147,10 @@ def test_global_queries_of_the_text_segment_alone_give_the_same_result(impl, mas
     kw = dict(impl=impl, max_global_tokens=length - text_start)
     full = longformer_attention(local, global_, masks, window, **kw)
     text_only = longformer_attention(local, text_query, masks, window, **kw)
-    np.testing.assert_array_equal(np.asarray(text_only), np.asarray(full))
+    if impl == "banded":  # both gather the same max_global_tokens query rows: the same products
+        np.testing.assert_array_equal(np.asarray(text_only), np.asarray(full))
+    else:  # a 90-row and a 30-row product: XLA:CPU may block them differently (seen: 4.8e-7 apart)
+        np.testing.assert_allclose(np.asarray(text_only), np.asarray(full), rtol=0, atol=1e-6)
 
 
 def test_unknown_attention_impl_is_refused():

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from emma_jax import vocabulary
 from emma_jax.configs import EMMA_SMALL, EMMA_TINY, EmmaConfig
 from emma_jax.convert import ConversionError, from_torch_state_dict, to_torch_state_dict
-from emma_jax.convert import original, torch_formats
-from emma_jax.convert.torch_names import flatten, word_embedding_keys
-from emma_jax.convert.vocabulary_resize import resize_state_dict, resize_vocabulary, row_sources
+from emma_jax.convert import load_init_checkpoint, original, torch_formats
+from emma_jax.convert.torch_names import word_embedding_keys
+from emma_jax.convert.vocabulary_resize import resize_state_dict
+from emma_jax.model.params import flatten
 from test_convert_names import load_golden, random_state_dict
 
 
@@ -105,20 +105,6 @@ def test_lightning_checkpoints_and_config_folders_per_policy(tmp_path, tiny_stat
     assert all(c.replace(vocab_size=10252) == EMMA_TINY for c in folders.values())
 
 
-def test_growing_the_vocabulary_as_the_original_does(tiny_state):
-    variables = from_torch_state_dict(tiny_state, EMMA_TINY)
-    with pytest.warns(UserWarning, match="7 token row"):
-        grown, config = resize_vocabulary(variables, EMMA_TINY, "combined", seed=5, vocab_pad_multiple=16)
-    assert config.vocab_size == 10259
-    table, bias = grown["params"]["word_embeddings"]["embedding"], grown["params"]["final_logits_bias"]
-    assert table.shape == (10272, 8) and bias.shape == (10272,)
-    np.testing.assert_array_equal(table[:10252], variables["params"]["word_embeddings"]["embedding"])
-    new = table[10252:10259]
-    assert new.std() > 0.005 and abs(new.std() - 0.02) < 0.015
-    assert not bias[10252:].any() and not table[10259:].any()
-    assert row_sources("combined", "action")[-1] == vocabulary.VARIANTS["combined"].token_id("<stop>")
-
-
 def test_bad_inputs_are_refused_with_the_key(tmp_path, tiny_state):
     variables = from_torch_state_dict(tiny_state, EMMA_TINY)
     with pytest.raises(ValueError, match=r"unknown export format or policy \['zip'\]"):
@@ -134,8 +120,11 @@ def test_bad_inputs_are_refused_with_the_key(tmp_path, tiny_state):
     out = original.export_original(variables, EMMA_TINY, tmp_path / "out", policies=["pretrain"])
     with pytest.raises(ConversionError, match="key 'emma.encoder.layers.0.fc1.weight': shape"):
         original.import_original(out / "hf", EMMA_TINY.replace(encoder_ffn_dim=16))
-    with pytest.raises(ValueError, match="no config.json beside the weights"):
-        original.import_original(out / "pretrain.ckpt")
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    (lone / "x.ckpt").write_bytes((out / "pretrain.ckpt").read_bytes())
+    with pytest.raises(ValueError, match=r"no model config: none of .*lone/config.json.*lone/heriot-watt/emma-base/config.json"):
+        original.import_original(lone / "x.ckpt")
     with pytest.raises(FileExistsError, match="exists"):
         original.export_original(variables, EMMA_TINY, out)
 
@@ -249,3 +238,18 @@ def test_overwrite_replaces_the_whole_output(tmp_path, tiny_state):
     original.export_original(variables, EMMA_TINY, tmp_path / "out", formats=["hf"], overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["hf"]
+
+
+def test_init_checkpoint_takes_what_the_converter_writes(tmp_path, tiny_state):
+    """A Lightning .ckpt names its model (hyper_parameters' model_name): the config folder the
+    converter wrote beside it gives the architecture and the class's vocabulary."""
+    variables = from_torch_state_dict(tiny_state, EMMA_TINY)
+    with pytest.warns(UserWarning, match="7 token row"):  # base weights -> the combined class
+        out = original.export_original(variables, EMMA_TINY, tmp_path / "out", policies=["combined", "pretrain"])
+    init = load_init_checkpoint(out / "combined.ckpt")
+    assert init.config == EMMA_TINY.with_vocabulary("combined") and init.source == str(out / "combined.ckpt")
+    np.testing.assert_array_equal(init.params["word_embeddings"]["embedding"][:10252],
+                                  variables["params"]["word_embeddings"]["embedding"])
+    assert load_init_checkpoint(out / "hf").config == EMMA_TINY  # an HF folder: its config.json
+    with pytest.raises(FileNotFoundError, match="init checkpoint .*missing.ckpt does not exist"):
+        load_init_checkpoint(tmp_path / "missing.ckpt")

@@ -14,7 +14,7 @@ from emma_jax.convert import (
     to_torch_state_dict,
     torch_keys,
 )
-from emma_jax.convert.torch_names import flatten, unflatten
+from emma_jax.model.params import flatten, unflatten
 
 GOLDEN_CASES = ("emma_small_public", "emma_small_multiframe_public")
 

@@ -17,7 +17,7 @@ from emma_jax.configs import EmmaConfig
 from emma_jax.convert import from_torch_state_dict
 from emma_jax.data.batch import ENCODER_INPUT_FIELDS, BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
 from emma_jax.evaluation import decoding
-from emma_jax.model import Emma
+from emma_jax.model import Emma, check_params
 from emma_jax.model.emma import init_variables
 from flax.linen import meta
 
@@ -169,6 +169,120 @@ def reference_beam(logits_fn, prefix, max_length, beams, length_penalty=1.0, **c
     return out, best_scores
 
 
+def constraint_progress(phrases, sequence):
+    """HF 4.18 `ConstraintListState.reset(sequence)` with one `DisjunctiveConstraint`, literally:
+    (completed, the phrase prefix in progress)."""
+    current = []
+    for token in sequence:
+        if len(current) + 1 <= max(map(len, phrases)) and any(p[: len(current) + 1] == current + [token] for p in phrases):
+            current = current + [token]
+            if current in phrases:
+                return True, []
+        else:
+            current = []  # a token that does not advance resets the constraint; it is not re-read
+    return False, current
+
+
+def advance_tokens(phrases, current):
+    """`DisjunctiveConstraint.advance()`: the trie's next tokens in insertion order."""
+    tokens = []
+    for phrase in phrases:
+        if phrase[: len(current)] == current and len(phrase) > len(current) and phrase[len(current)] not in tokens:
+            tokens.append(phrase[len(current)])
+    return tokens
+
+
+def reference_constrained_beam(logits_fn, prefix, max_length, beams, phrases, **constraints):
+    """HF 4.18 `constrained_beam_search` + `ConstrainedBeamSearchScorer`, literally (lists, banks,
+    round-robin over banks, advancing candidates scored by their token's log-prob alone)."""
+    batch, p = prefix.shape
+    seqlen = max(map(len, phrases))
+    ids = [list(row) for row in np.repeat(prefix, beams, axis=0)]
+    beam_scores = np.zeros((batch, beams), np.float32)
+    beam_scores[:, 1:] = -1e9
+    beam_scores = beam_scores.reshape(-1)
+    hyps = [[] for _ in range(batch)]
+    done = [False] * batch
+
+    def add(b, tokens, total):
+        score = total / len(tokens)
+        if len(hyps[b]) < beams or score > min(s for s, _ in hyps[b]):
+            hyps[b].append((score, list(tokens)))
+            if len(hyps[b]) > beams:
+                hyps[b].remove(min(hyps[b], key=lambda h: h[0]))
+
+    def bank(sequence):
+        completed, current = constraint_progress(phrases, sequence)
+        return seqlen if completed else len(current)
+
+    cur = p
+    while True:
+        buffer = np.full((batch * beams, max_length), PAD, np.int32)
+        buffer[:, :cur] = np.array(ids)
+        logp = log_softmax(logits_fn(buffer)[:, cur - 1])
+        vocab = logp.shape[-1]
+        logp[:, banned(cur, p, vocab, **constraints)] = -np.inf
+        scores = (logp + beam_scores[:, None]).reshape(batch, beams * vocab)
+        chosen = []
+        for b in range(batch):
+            order = np.argsort(-scores[b], kind="stable")[: 2 * beams]
+            if done[b]:
+                chosen += [(0.0, PAD, 0)] * beams
+                continue
+            sent = []
+            for rank, flat in enumerate(order):
+                row, token, score = b * beams + flat // vocab, flat % vocab, scores[b, flat]
+                if token == EOS:
+                    if rank < beams and constraint_progress(phrases, ids[row])[0]:
+                        add(b, ids[row], score)
+                    continue
+                sent.append((score, token, row))
+                if len(sent) == beams:
+                    break
+            seqs = [ids[row] + [token] for _, token, row in sent]
+            new = []
+            for j in range(beams):
+                row = b * beams + j
+                completed, current = constraint_progress(phrases, ids[row])
+                if completed:
+                    continue
+                for token in advance_tokens(phrases, current):
+                    if ids[row] + [token] not in seqs:
+                        seqs.append(ids[row] + [token])
+                        new.append((logp[row, token], token, row))
+            if new:
+                candidates = sent + new
+                banks = [bank(ids[row] + [token]) for _, token, row in candidates]
+                zipped = [k * 100 + score for k, (score, _, _) in zip(banks, candidates)]
+                indices = sorted(range(len(candidates)), key=lambda i: -zipped[i])
+                increments, counter, current_bank = [], -1, banks[indices[0]]
+                for i in indices:
+                    counter = counter + 1 if banks[i] == current_bank else 0
+                    current_bank = banks[i]
+                    increments.append(counter)
+                picked = [indices[i] for i in np.argsort(increments, kind="mergesort")][:beams]
+                sent = [candidates[i] for i in picked]
+            chosen += sent
+            best = scores[b, order[0]]
+            done[b] = done[b] or (len(hyps[b]) >= beams and min(s for s, _ in hyps[b]) >= best / cur)
+        beam_scores = np.array([c[0] for c in chosen], np.float32)
+        ids = [ids[row] + [token] for _, token, row in chosen]
+        cur += 1
+        if all(done) or cur >= max_length:
+            break
+    out = np.full((batch, max_length), PAD, np.int32)
+    for b in range(batch):
+        if not done[b]:
+            met = [j for j in range(beams) if constraint_progress(phrases, ids[b * beams + j])[0]]
+            for j in met or range(beams):
+                add(b, ids[b * beams + j], beam_scores[b * beams + j])
+        _, tokens = sorted(hyps[b], key=lambda h: h[0])[-1]
+        out[b, : len(tokens)] = tokens
+        if len(tokens) < max_length:
+            out[b, len(tokens)] = EOS
+    return out
+
+
 def start_prefix(batch_size):
     return np.full((batch_size, 1), START, np.int32)
 
@@ -234,6 +348,36 @@ def test_contextual_routing_first_tokens_are_forced(tiny, logits_fn):
         assert np.isin(out[:, 1 + k], ids).all(), (k, out[:, 1 + k])
     expected, _ = reference_beam(logits_fn, start_prefix(3), LENGTH, 2, allowed=allowed)
     np.testing.assert_array_equal(out, expected)
+
+
+CR_PHRASES = [[vocabulary.variant("cr").token_id(kind), vocabulary.variant("cr").token_id(match)]
+              for kind in ("<act>", "<search>") for match in vocabulary.CR_TOKENS[2:]]
+
+
+@pytest.mark.parametrize("beams, min_length, prefix_tokens", [(2, 1, ()), (3, 0, ()), (2, 0, (CR_PHRASES[5][0],))])
+def test_constrained_beam_search_equals_hf_reference(tiny, logits_fn, beams, min_length, prefix_tokens):
+    """The CR policy's force_words_ids: HF 4.18's constrained beam search, token for token; every
+    output holds one of the eight <act>|<search> x match pairs (a prefix ending in <search> counts)."""
+    model, params, batch = tiny
+    prefix = np.concatenate([start_prefix(3), np.full((3, len(prefix_tokens)), prefix_tokens, np.int32)], axis=1)
+    cfg = decoding.DecodingConfig(max_length=LENGTH, num_beams=beams, min_length=min_length)
+    constraint = decoding.contextual_routing_constraint(CONFIG.vocab_size, "cr")
+    out = np.asarray(decoding.generate(model, params, batch, cfg, decoder_prefix=prefix, constraint=constraint).tokens)
+    expected = reference_constrained_beam(logits_fn, prefix, LENGTH, beams, CR_PHRASES, min_length=min_length)
+    np.testing.assert_array_equal(out, expected)
+    for row in out:
+        assert any(list(row[i : i + 2]) in CR_PHRASES for i in range(len(row) - 1)), row
+    unconstrained = np.asarray(decoding.generate(model, params, batch, cfg, decoder_prefix=prefix).tokens)
+    assert not all(any(list(r[i : i + 2]) in CR_PHRASES for i in range(len(r) - 1)) for r in unconstrained)
+
+
+def test_constraint_phrases_are_checked(tiny):
+    model, params, batch = tiny
+    with pytest.raises(ValueError, match="prefix of another"):
+        decoding.disjunctive_constraint([[5, 6], [5]], CONFIG.vocab_size)
+    with pytest.raises(ValueError, match="needs beam search with num_beams >= 2"):
+        decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH),
+                          constraint=decoding.contextual_routing_constraint(CONFIG.vocab_size))
 
 
 def temporal_batch():
@@ -321,7 +465,7 @@ def test_prefix_longer_than_max_length_is_refused(tiny):
 def test_params_of_another_config_are_refused(other, parameter):
     params = jax.eval_shape(lambda: meta.unbox(init_variables(Emma(other), jax.random.key(0))["params"]))
     with pytest.raises(ValueError, match=r"checkpoint does not match the model config") as error:
-        decoding.check_params(params, Emma(CONFIG))
+        check_params(params, Emma(CONFIG))
     assert parameter in str(error.value)
 
 
@@ -351,7 +495,7 @@ def load_golden(golden_dir, case="emma_small_public"):
 def test_golden_weights_cached_equals_uncached(golden_dir, case, num_beams):
     config, params, batch = load_golden(golden_dir, case)
     model = Emma(config)
-    decoding.check_params(params, model)
+    check_params(params, model)
     max_length = 8
     cfg = decoding.DecodingConfig(max_length=max_length, min_length=max_length, num_beams=num_beams)
     out = np.asarray(decoding.generate(model, params, batch, cfg).tokens)
@@ -383,7 +527,7 @@ def test_prepared_pair_decodes_as_the_uncached_model(tiny, dtype):
     assert layer["self_attn"]["q_proj"]["kernel"].dtype == jnp.dtype(dtype)
     assert layer["self_attn"]["q_proj"]["kernel"].shape == (2, 8, 16)  # (heads, head_dim, d_model)
     assert layer["final_layer_norm"]["scale"].dtype == jnp.float32  # vectors stay as stored
-    decoding.check_params(prepared, prepared_model)
+    check_params(prepared, prepared_model)
     out = decoding.generate(prepared_model, prepared, batch, decoding.DecodingConfig(max_length=LENGTH))
     reference = reference_greedy(full_logits_fn(prepared_model, prepared, batch, LENGTH), start_prefix(3), LENGTH)
     np.testing.assert_array_equal(np.asarray(out.tokens), reference)

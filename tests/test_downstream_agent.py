@@ -1,4 +1,6 @@
-"""The agent step on a random tiny model: constrained routing, prompts, and what it returns."""
+"""The agent step on a random tiny model: the original's API-path decoding (CR policy with its
+constraint, beam search elsewhere, compared token for token with HF 4.18 transcribed in the tests),
+prompts, and what it returns."""
 
 from __future__ import annotations
 
@@ -8,11 +10,14 @@ import pytest
 from flax.linen import meta
 
 from emma_jax import agent
-from emma_jax.configs import get_preset
+from emma_jax.configs import EMMA_TINY, get_preset
+from emma_jax.convert import from_torch_state_dict
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import load_tokenizer
-from emma_jax.evaluation.downstream import routing_decision
+from emma_jax.evaluation.downstream import clean, routing_decision, split_actions
 from emma_jax.model import Emma, init_variables
+from test_convert_names import random_state_dict
+from test_decoding import CR_PHRASES, full_logits_fn, reference_beam, reference_constrained_beam, start_prefix
 
 
 @pytest.fixture(scope="module")
@@ -34,11 +39,55 @@ def frames(n, seed=0):
     return [ds.synthetic_frame([0, 1, 2], rng) for _ in range(n)]
 
 
-def test_routing_is_constrained_to_a_route_and_a_match(policy, tokenizer):
-    route, output, match, _ = agent.route(policy, frames(1), "pick up the apple", "empty", tokenizer, agent.AgentConfig())
-    kind, cls = routing_decision(output)
-    assert kind in ("<act>", "<search>") and cls in ds.vocabulary.CR_TOKENS[2:]
-    assert route in (agent.ROUTE_ACT, agent.ROUTE_SEARCH, agent.ROUTE_CLARIFY) and match == cls
+def test_defaults_are_the_original_api_paths():
+    config = agent.AgentConfig()
+    assert (config.num_beams, config.action_max_new_tokens, config.cr_num_beams) == (5, 80, 2)
+    assert {v: agent.class_max_length(v) for v in ("action", "cr", "combined")} == {"action": 25, "cr": 8, "combined": 80}
+
+
+@pytest.fixture(scope="module")
+def cr_policy():
+    """A CR policy whose weights came through the converter (an original state dict)."""
+    config = EMMA_TINY.replace(d_model=16, encoder_ffn_dim=32, decoder_ffn_dim=32, init_std=0.5).with_vocabulary("cr")
+    params = from_torch_state_dict(random_state_dict(config, seed=4), config)["params"]
+    return Emma(config), params
+
+
+def test_cr_policy_routes_with_its_constraint_as_hf_does(cr_policy, fixtures_dir):
+    model, params = cr_policy
+    tokenizer = load_tokenizer(fixtures_dir / "heriot-watt" / "emma-base", "cr")
+    policy = agent.Policy.prepared(model, params, "cr")
+    config = agent.AgentConfig()
+    scene = frames(2, seed=5)
+    for instruction in ("pick up the red apple", "go to the fridge", "turn on the light"):
+        route, output, match, _ = agent.route(policy, scene, instruction, "empty", tokenizer, config)
+        text = ds.routing_source_text(instruction, "empty")
+        batch = agent._batch([agent._example(scene, text, tokenizer, ds.ROUTING_TASK, config.max_text_tokens)],
+                             config.max_text_tokens)  # fmt: skip
+        expected = reference_constrained_beam(full_logits_fn(model, params, batch, 8), start_prefix(1), 8, 2, CR_PHRASES,
+                                              min_length=1)  # fmt: skip
+        assert output == clean(tokenizer.decode(expected[0].tolist()))
+        pairs = [f"{kind}{cls}" for kind in ("<act>", "<search>") for cls in ds.vocabulary.CR_TOKENS[2:]]
+        assert any(pair in output.replace(" ", "") for pair in pairs), output  # where it is, is the model's choice
+        assert (route, match) == (agent.route_of(output), routing_decision(output)[1])
+
+
+def test_action_execution_is_beam_search_over_80_new_tokens(cr_policy, fixtures_dir):
+    model, params = cr_policy
+    model, params = Emma(model.config.with_vocabulary("action")), None
+    config = model.config
+    params = from_torch_state_dict(random_state_dict(config, seed=6), config)["params"]
+    tokenizer = load_tokenizer(fixtures_dir / "heriot-watt" / "emma-base", "action")
+    policy = agent.Policy.prepared(model, params, "action")
+    scene, previous = frames(2, seed=7), ["look around."]
+    output, _ = agent.act(policy, scene, "pick up the apple", "empty", None, previous, tokenizer, agent.AgentConfig())
+    text = ds.action_source_text("pick up the apple", "empty", None, instance_id="agent")
+    batch = agent._batch([agent._example(scene, text, tokenizer, ds.ACTION_TASK, 64)], 64)
+    prefix = agent.action_prompt_ids(previous, tokenizer, 64)
+    max_length = min(prefix.shape[1] + 80, config.max_decoder_position_embeddings)
+    expected, _ = reference_beam(full_logits_fn(model, params, batch, max_length), prefix, max_length, 5)
+    actions = split_actions(tokenizer.decode(expected[0, prefix.shape[1] :].tolist()))
+    assert output == (actions[0] if actions else "")
 
 
 def test_action_prompt_is_the_shifted_previous_actions(tokenizer):

@@ -75,7 +75,6 @@ def test_tiny_finetune_beats_chance(fixtures_dir):
     config.model.overrides = MODEL
     config.train.num_steps = STEPS
     config.optimizer.peak_learning_rate = LEARNING_RATE
-    config.optimizer.freeze_pad_row = False
     model, model_cfg = loop.build_model(config)
     optimizer = make_optimizer(optimizer_config(config, model_cfg.vocab_size))
     state = jax.jit(loop.init_state_fn(model, optimizer.tx))(jax.random.PRNGKey(0))

@@ -4,6 +4,7 @@ same batches, and the recipes' `simbot` source on the original's databases."""
 from __future__ import annotations
 
 import collections
+import functools
 import importlib.util
 import json
 import subprocess
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from emma_jax.convert import load_init_checkpoint
 from emma_jax.data import downstream_pipeline as dp
 from emma_jax.data.batch import FILLER_TASK_ID, task_id
 from emma_jax.data.sources.simbot import read_instances
@@ -36,7 +38,7 @@ def finetune_config(num_steps: int, init_checkpoint: str, eval_every: int = 0):
     c.data.update(source="generated_simbot", num_examples=24, num_validation_examples=6)
     c.downstream.update(max_frames=2, max_text_tokens=48, max_target_tokens=24, shuffle_objects=True, init_checkpoint=init_checkpoint)
     c.train.update(batch_size=8, num_steps=num_steps, log_every=1, checkpoint_every=2, eval_every=eval_every)
-    c.optimizer.update(peak_learning_rate=0.0, schedule_steps=STEPS, freeze_pad_row=False)
+    c.optimizer.update(peak_learning_rate=0.0, schedule_steps=STEPS)
     return c
 
 
@@ -48,9 +50,10 @@ def test_finetune_starts_from_the_configured_checkpoint_and_resumes_on_the_same_
     loop.train(pretrain, str(tmp_path / "pretrain"))
 
     init = str(tmp_path / "pretrain")
-    straight = loop.train(finetune_config(STEPS, init, eval_every=2), str(tmp_path / "straight"))
-    half = loop.train(finetune_config(STEPS // 2, init), str(tmp_path / "resumed"))
-    resumed = loop.train(finetune_config(STEPS, init), str(tmp_path / "resumed"))
+    load = functools.partial(load_init_checkpoint, init)  # what launch/pretrain.py does with the config's path
+    straight = loop.train(finetune_config(STEPS, init, eval_every=2), str(tmp_path / "straight"), load_init=load)
+    half = loop.train(finetune_config(STEPS // 2, init), str(tmp_path / "resumed"), load_init=load)
+    resumed = loop.train(finetune_config(STEPS, init), str(tmp_path / "resumed"), load_init=None)  # resumes
     curve = {**half.losses, **resumed.losses}
     assert [curve[s] for s in sorted(curve)] == [straight.losses[s] for s in range(1, STEPS + 1)]
     assert len(set(straight.losses.values())) == STEPS  # every step saw a different batch

@@ -1,11 +1,8 @@
 """Instances: the torch-free `.pt` reader, the original database reader, the directory format,
 flat records, and what each does with bad input."""
 
-import collections
-import io
 import json
 import lzma
-import pickle
 import sqlite3
 import zipfile
 from pathlib import Path
@@ -26,71 +23,12 @@ from emma_jax.data.sources import (
     write_directory,
 )
 from emma_jax.data.sources.errors import INVALID, MISSING_FEATURES, STRICT
+from pt_files import write_pt
 
 DB = "storage/fixtures/instances.db"
 COCO_FILE = "storage/fixtures/datasets/coco/image_features/000000107885.pt"
 
-# ----------------------------------------------------------------------------- writing .pt files
-
-
-class _StoragePlaceholder:
-    """Pickled by name, then renamed to torch.FloatStorage in the bytes."""
-
-
-def _rebuild_placeholder(*args):
-    """Pickled by name, then renamed to torch._utils._rebuild_tensor_v2 in the bytes."""
-
-
-class _StorageRef:
-    def __init__(self, key: str, numel: int) -> None:
-        self.key, self.numel = key, numel
-
-
-class _TensorRef:
-    """A C- or Fortran-ordered float32 array, pickled as a view of its storage (memory order)."""
-
-    def __init__(self, key: str, array: np.ndarray) -> None:
-        self.key, self.array = key, array
-
-    def __reduce__(self):
-        stride = tuple(s // self.array.itemsize for s in self.array.strides)
-        shape = self.array.shape
-        args = (_StorageRef(self.key, self.array.size), 0, shape, stride, False, collections.OrderedDict())
-        return (_rebuild_placeholder, args)
-
-
-class _TorchLikePickler(pickle.Pickler):
-    def persistent_id(self, obj):
-        if isinstance(obj, _StorageRef):
-            return ("storage", _StoragePlaceholder, obj.key, "cpu", obj.numel)
-        return None
-
-
-def write_pt(path: Path, values: dict) -> None:
-    """Write `values` (float32 arrays and ints) as torch's zip format, as `torch.save` lays it out."""
-    storages, objects = {}, {}
-    for name, value in values.items():
-        if isinstance(value, np.ndarray):
-            key = str(len(storages))
-            array = value.astype("<f4", order="K")
-            storages[key] = array.ravel(order="K")
-            objects[name] = _TensorRef(key, array)
-        else:
-            objects[name] = value
-    buffer = io.BytesIO()
-    _TorchLikePickler(buffer, protocol=2).dump(objects)
-    data = buffer.getvalue()
-    for placeholder, real in (
-        (f"c{__name__}\n_rebuild_placeholder\n", "ctorch._utils\n_rebuild_tensor_v2\n"),
-        (f"c{__name__}\n_StoragePlaceholder\n", "ctorch\nFloatStorage\n"),
-    ):
-        assert placeholder.encode() in data
-        data = data.replace(placeholder.encode(), real.encode())
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as archive:
-        archive.writestr("archive/data.pkl", data)
-        for key, array in storages.items():
-            archive.writestr(f"archive/data/{key}", array.tobytes())
-        archive.writestr("archive/version", "3\n")
+# ----------------------------------------------------------------------------- generated data
 
 
 def feature_values(rng, n=5, width=640, height=480, region_dim=2048) -> dict:

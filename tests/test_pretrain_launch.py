@@ -143,7 +143,7 @@ def test_finetune_from_a_pretraining_run_into_a_larger_vocabulary(config_file, t
     assert result.returncode == 0, result.stderr[-2000:]
     finetune = tmp_path / "finetune"
     result = _launch(f"--config={config_file}", "--config.model.preset=emma-tiny-action", "--config.train.num_steps=1",
-                     "--config.optimizer.freeze_pad_row=False", "--config.optimizer.peak_learning_rate=0.0",
+                     "--config.optimizer.peak_learning_rate=0.0",
                      f"--init_checkpoint={pretrain}", f"--workdir={finetune}")
     assert result.returncode == 0, result.stderr[-2000:]
     assert "initialised parameters from" in result.stderr

@@ -5,6 +5,7 @@ import random
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import tokenizers
 
@@ -128,7 +129,7 @@ def test_released_save_copies_the_files(released_dir, tmp_path):
 def test_sentencepiece_keeps_special_ids(sp_model):
     tokenizer = tok.load_tokenizer(sp_model)
     assert isinstance(tokenizer, tok.SentencePieceTokenizer)
-    assert tokenizer.vocab_size == TINY_VOCAB
+    assert tokenizer.num_pieces == TINY_VOCAB and tokenizer.vocab_size == vocabulary.BASE_VOCAB_SIZE
     for token_id, token in enumerate(vocabulary.SPECIAL_TOKENS):
         assert tokenizer.token_to_id(token) == token_id
         assert tokenizer.id_to_token(token_id) == token
@@ -165,7 +166,7 @@ def test_sentencepiece_special_tokens_inside_text(sp_model):
     tokenizer = tok.load_tokenizer(sp_model, "combined")
     text = "<s>go <act><one_match> <mask> to<frame_token_3><vis_token_100> <stop>.</s><pad><unk>"
     ids = tokenizer.encode(text, add_special_tokens=False)
-    act, one_match = TINY_VOCAB + 0, TINY_VOCAB + 2  # the variant's 1st and 3rd tokens
+    act, one_match = (vocabulary.VARIANTS["combined"].token_id(t) for t in ("<act>", "<one_match>"))
     start = ids.index(act)
     assert ids[start : start + 3] == [act, one_match, vocabulary.MASK_ID], "<mask> swallows the space on its left"
     assert ids[0] == 0 and ids[-3:] == [2, 1, 3]
@@ -175,19 +176,22 @@ def test_sentencepiece_special_tokens_inside_text(sp_model):
 
 
 @pytest.mark.parametrize("variant", sorted(vocabulary.VARIANTS))
-def test_sentencepiece_variant_tokens_follow_the_base_vocabulary(sp_model, variant):
-    """Variant tokens sit right after the base pieces, as the original's add_special_tokens puts them;
-    with the released base size (10252) that is exactly vocabulary.VARIANTS."""
+def test_sentencepiece_variant_tokens_take_their_released_ids(sp_model, variant):
+    """Variant tokens sit at 10252 + i (vocabulary.VARIANTS: their checkpoint rows) whatever the
+    number of pieces; the ids between the pieces and 10252 are reserved placeholders."""
     tokenizer = tok.load_tokenizer(sp_model, variant)
     spec = vocabulary.variant(variant)
-    assert tokenizer.vocab_size == TINY_VOCAB + len(spec.added_tokens)
+    assert tokenizer.vocab_size == spec.vocab_size
     for token in spec.added_tokens:
         token_id = tokenizer.token_to_id(token)
-        assert token_id == spec.token_id(token) - vocabulary.BASE_VOCAB_SIZE + TINY_VOCAB
+        assert token_id == spec.token_id(token)
         assert tokenizer.id_to_token(token_id) == token
         assert tokenizer.encode(f"x {token}.")[-3] == token_id
     with pytest.raises(KeyError, match="outside"):
         tokenizer.id_to_token(tokenizer.vocab_size)
+    reserved = [TINY_VOCAB, vocabulary.BASE_VOCAB_SIZE - 1]
+    assert [tokenizer.id_to_token(i) for i in reserved] == [f"<unused_{i}>" for i in reserved]
+    assert tokenizer.decode([vocabulary.BOS_ID, TINY_VOCAB, vocabulary.EOS_ID], skip_special_tokens=True) == f"<unused_{TINY_VOCAB}>"
 
 
 def test_sentencepiece_unseen_characters(sp_model, tmp_path):
@@ -216,6 +220,8 @@ def test_train_rejects_bad_arguments(tmp_path):
     (tmp_path / "c.txt").write_text("hello world\n")
     with pytest.raises(ValueError, match="357 special"):
         tok.train_sentencepiece(tmp_path / "c.txt", tmp_path / "m", vocab_size=300)
+    with pytest.raises(ValueError, match="at most 10252, where the downstream tokens begin"):
+        tok.train_sentencepiece(tmp_path / "c.txt", tmp_path / "m", vocab_size=10253)
 
 
 def test_load_rejects_models_without_the_special_ids(tmp_path):
@@ -280,10 +286,40 @@ def test_train_tokenizer_command(tmp_path):
     command = [sys.executable, "launch/train_tokenizer.py", f"--input={tmp_path / 'c.txt'}",
                f"--output={tmp_path / 'cli'}", "--vocab_size=450"]  # fmt: skip
     subprocess.run(command, check=True, capture_output=True, cwd=tok.Path(__file__).resolve().parents[1])
-    assert tok.load_tokenizer(tmp_path / "cli.model").vocab_size == 450
+    assert tok.load_tokenizer(tmp_path / "cli.model").num_pieces == 450
 
 
 def test_clean_up_tokenization_is_hf_rule_set():
     assert tok.clean_up_tokenization("a . b , c ? d ! it 's do n't I 'm we 're they 've ' x") == (
         "a. b, c? d! it's don't I'm we're they've'x"
     )
+
+
+def test_converter_hand_over_keeps_every_token_at_its_checkpoint_row(sp_model, tmp_path):
+    """A combined-vocabulary model with a 600-piece sentencepiece tokenizer, exported for the agent:
+    the exported tokenizer files, loaded as the original loads them and extended by the combined
+    policy's tokens, give every token the id of its row in combined.ckpt, and decode round-trips."""
+    torch = pytest.importorskip("torch")
+    from emma_jax.configs import EMMA_TINY
+    from emma_jax.convert import from_torch_state_dict, original
+    from test_convert_names import random_state_dict
+
+    config = EMMA_TINY.with_vocabulary("combined")
+    variables = from_torch_state_dict(random_state_dict(config, seed=3), config)
+    out = original.export_original(variables, config, tmp_path / "out", policies=["combined"], model_name="emma-x",
+                                   tokenizer=sp_model)
+    exported = tok.ReleasedBpeTokenizer(out / "hf", "combined")  # LEDTokenizerFast + add_special_tokens
+    ours = tok.load_tokenizer(sp_model, "combined")
+    checkpoint = torch.load(out / "combined.ckpt", weights_only=False)
+    rows = checkpoint["state_dict"]["emma.lm_head.weight"].numpy()
+    table = np.asarray(variables["params"]["word_embeddings"]["embedding"])
+    assert rows.shape[0] == exported.vocab_size == ours.vocab_size == 10259
+    assert json.loads((out / "emma-x-combined" / "config.json").read_text())["vocab_size"] == 10259
+    for token in vocabulary.variant("combined").added_tokens:
+        token_id = exported.token_to_id(token)
+        assert token_id == ours.token_to_id(token) == vocabulary.VARIANTS["combined"].token_id(token)
+        np.testing.assert_array_equal(rows[token_id], table[token_id])
+    text = "<act><one_match> pick up the mug <frame_token_2> <vis_token_4> <stop>."
+    ids = exported.encode(text)
+    assert ids == ours.encode(text)
+    assert exported.decode(ids, skip_special_tokens=False) == tok.clean_up_tokenization(f"<s>{text}</s>")

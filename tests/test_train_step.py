@@ -56,7 +56,8 @@ def with_dropout():
     return model, batch, optimizer, state, grad_fn
 
 
-def test_every_parameter_gets_gradient_except_pad_row_and_logits_bias(with_dropout):
+def test_every_parameter_gets_gradient_pad_row_included_except_logits_bias(with_dropout):
+    """The pad row gets its gradient from the tied LM head, as in the original (reference §2)."""
     _, batch, optimizer, state, grad_fn = with_dropout
     grads, _ = grad_fn(1)(state.params, batch, jax.random.PRNGKey(2), 0)
     trainable = optimizer.trainable(grads)
@@ -69,8 +70,7 @@ def test_every_parameter_gets_gradient_except_pad_row_and_logits_bias(with_dropo
             assert np.all(g == 0)
             continue
         if name == "word_embeddings/embedding":
-            assert np.all(g[vocabulary.PAD_ID] == 0)
-            g = np.delete(g, vocabulary.PAD_ID, axis=0)
+            assert np.abs(g[vocabulary.PAD_ID]).sum() > 0
         per_layer = g.reshape(g.shape[0], -1) if "/layers/" in name else g.reshape(1, -1)
         assert np.all(np.abs(per_layer).sum(axis=1) > 0), f"{name} gets no gradient"
     assert {"scene_embeddings/obj_embedding/kernel", "object_embeddings/obj_embedding/kernel",

@@ -16,10 +16,14 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.convert import torch_formats
-from emma_jax.convert.torch_names import from_torch_state_dict, to_torch_state_dict
+from emma_jax.convert.torch_names import WORD_EMBEDDING_KEY, from_torch_state_dict, to_torch_state_dict
 from emma_jax.convert.vocabulary_resize import resize_state_dict
+from emma_jax.model.params import strip_vocabulary_padding, unstack_layers
+from emma_jax.training.checkpoints import load_params
+from emma_jax.training.loop import InitParams
 
 Progress = Callable[[str], None]
 FORMATS = ("hf", "lightning")
@@ -41,29 +45,62 @@ def import_original(
 ) -> tuple[dict[str, Any], EmmaConfig, dict[str, Any] | None]:
     """An original checkpoint (.ckpt, .bin, .safetensors or HF folder) -> (variables, config, hyper_parameters).
 
-    `config` is an EmmaConfig, a config.json / folder / preset name; by default the config.json
-    beside the weights (a Lightning .ckpt carries none: pass the `X-<variant>` folder or a preset).
+    `config` is an EmmaConfig, a config.json / folder / preset name. By default: the config.json
+    beside the weights, else (a Lightning .ckpt) the config folder its `hyper_parameters` name,
+    `model_name` plus the suffix of the vocabulary its weights have, beside the file or under the
+    working directory, as the original agent resolves it.
     """
     path = Path(path)
-    config = _resolve_config(path, config)
     progress(f"reading {path}")
     state_dict, hyper_parameters = torch_formats.read_state_dict(path, allow_unsafe_pickle=allow_unsafe_pickle)
+    config = _resolve_config(path, config, hyper_parameters, state_dict)
     variables = from_torch_state_dict(
         state_dict, config, scan_layers=scan_layers, vocab_pad_multiple=vocab_pad_multiple, progress=progress
     )
     return variables, config, hyper_parameters
 
 
-def _resolve_config(path: Path, config: EmmaConfig | str | os.PathLike | None) -> EmmaConfig:
+def _resolve_config(path: Path, config: EmmaConfig | str | os.PathLike | None,
+                    hyper_parameters: Mapping[str, Any] | None, state_dict: Mapping[str, Any]) -> EmmaConfig:
     if isinstance(config, EmmaConfig):
         return config
     if config is not None:
         return torch_formats.read_config(config)
     folder = path if path.is_dir() else path.parent
-    if (folder / torch_formats.CONFIG_FILE).is_file():
-        return torch_formats.read_config(folder)
-    raise ValueError(f"{path}: no config.json beside the weights; pass the model config "
-                     "(a config.json, a folder holding one, or a preset such as emma-base-combined)")
+    candidates = [folder]
+    model_name = (hyper_parameters or {}).get("model_name")
+    if isinstance(model_name, str) and model_name:
+        suffix = _variant_suffix(state_dict[WORD_EMBEDDING_KEY].shape[0])
+        candidates += [folder / f"{model_name}{suffix}", Path(f"{model_name}{suffix}")]
+    for candidate in candidates:
+        if (candidate / torch_formats.CONFIG_FILE).is_file():
+            return torch_formats.read_config(candidate)
+    raise ValueError(f"{path}: no model config: none of {[str(c / torch_formats.CONFIG_FILE) for c in candidates]} "
+                     "exists; pass the model config (a config.json, a folder holding one, or a preset such as "
+                     "emma-base-combined)")
+
+
+def _variant_suffix(vocab_rows: int) -> str:
+    """The config folder suffix of the policy class whose vocabulary has `vocab_rows` ids."""
+    variant = vocabulary.variant_for_size(vocab_rows)
+    return next(suffix for name, suffix in torch_formats.POLICIES.values() if name == variant)
+
+
+def load_init_checkpoint(
+    path: str | os.PathLike, config: EmmaConfig | str | os.PathLike | None = None, *, allow_unsafe_pickle: bool = False
+) -> InitParams:
+    """What a fine-tune starts from: a run or params folder of ours (latest step), or an original
+    checkpoint (`import_original`; `config` as there). Unscanned, exactly vocab_size rows."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"init checkpoint {path} does not exist")
+    original = path.is_file() or any((path / name).is_file() for name in (torch_formats.SAFETENSORS_FILE, torch_formats.BIN_FILE))
+    if original:
+        variables, model_config, _ = import_original(path, config, allow_unsafe_pickle=allow_unsafe_pickle)
+        params = variables["params"]
+    else:
+        params, model_config = load_params(path)
+    return InitParams(params, model_config, str(path))
 
 
 def export_original(
@@ -110,9 +147,7 @@ def export_original(
 
 
 def _save_torch(obj: Any, path: Path) -> None:
-    import torch
-
-    torch.save(obj, path)
+    torch_formats.import_torch().save(obj, path)
 
 
 # --- our side: params-only orbax checkpoints -----------------------------------------------------
@@ -122,8 +157,6 @@ def save_params_checkpoint(directory: str | os.PathLike, variables: Mapping[str,
     """Our parameters as step 0 of an orbax checkpoint with the `params` and `config` items that
     `emma_jax.training.checkpoints.load_params` reads (unscanned, exactly vocab_size rows)."""
     import orbax.checkpoint as ocp
-
-    from emma_jax.training.checkpoints import strip_vocabulary_padding, unstack_layers
 
     directory = Path(directory).absolute()
     if directory.exists():
@@ -148,7 +181,5 @@ def _to_numpy(tree: Any) -> Any:
 
 def load_ours(directory: str | os.PathLike, step: int | None = None) -> tuple[dict[str, Any], EmmaConfig]:
     """Our variables and config from a training run's (or `save_params_checkpoint`'s) orbax folder."""
-    from emma_jax.training.checkpoints import load_params
-
     params, config = load_params(directory, step)
     return {"params": params}, config

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import shutil
@@ -61,6 +62,21 @@ SAFE_GLOBALS: dict[str, type] = {
 }
 
 
+class CheckpointFileError(ValueError):
+    """A checkpoint file that is truncated, is not the format its name says, or breaks its format's rules."""
+
+
+def import_torch():
+    """torch, or an error that says how to install the optional extra the torch formats need."""
+    try:
+        import torch
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(
+            "reading or writing PyTorch files (.bin, .pt, .ckpt) needs torch: pip install -e \".[torch]\""
+        ) from None
+    return torch
+
+
 # --- reading ---------------------------------------------------------------------------------
 
 
@@ -68,9 +84,9 @@ def load_torch_file(path: str | os.PathLike, *, allow_unsafe_pickle: bool = Fals
     """`torch.load` on CPU with weights_only=True and the Lightning allow-list.
 
     With `allow_unsafe_pickle` the file is unpickled fully (it can run arbitrary code), with a warning.
+    A file torch cannot read (truncated, or not written by `torch.save`) raises `CheckpointFileError`.
     """
-    import torch
-
+    torch = import_torch()
     path = Path(path)
     if allow_unsafe_pickle:
         warnings.warn(f"{path}: unpickling fully (weights_only=False); this runs code from the file, "
@@ -80,24 +96,32 @@ def load_torch_file(path: str | os.PathLike, *, allow_unsafe_pickle: bool = Fals
     try:
         with torch.serialization.safe_globals(stand_ins):
             return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises UnpicklingError, or RuntimeError for other refusals
-        if "Weights only load failed" not in str(e):
-            raise
-        raise ValueError(
-            f"{path}: holds objects outside the safe allow-list ({_unpickling_culprit(str(e))}); "
-            "pass allow_unsafe_pickle=True (--allow_unsafe_pickle) to unpickle it fully, "
-            "only if you trust the file"
+    except Exception as e:  # torch raises UnpicklingError, RuntimeError, OSError, KeyError, EOFError, ...
+        if "Weights only load failed" in str(e) and _unpickling_culprit(str(e)):
+            raise ValueError(
+                f"{path}: holds objects outside the safe allow-list ({_unpickling_culprit(str(e))}); "
+                "pass allow_unsafe_pickle=True (--allow_unsafe_pickle) to unpickle it fully, "
+                "only if you trust the file"
+            ) from None
+        raise CheckpointFileError(
+            f"{path}: not a readable torch checkpoint: truncated, or not a file torch.save wrote ({_first_line(e)})"
         ) from None
 
 
-def _unpickling_culprit(message: str) -> str:
+def _first_line(error: Exception) -> str:
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0] if lines else ''}"
+
+
+def _unpickling_culprit(message: str) -> str | None:
+    """The global or class that torch's weights-only unpickler refused, if its message names one."""
     found = re.search(r"GLOBAL (\S+)", message) or re.search(r"got (<class [^>]+>)", message)
-    return f"found {found.group(1)}" if found else "see torch.load's weights_only documentation"
+    return f"found {found.group(1)}" if found else None
 
 
 def torch_to_numpy(tensor: Any) -> np.ndarray:
     """A CPU torch tensor as numpy, bfloat16 included (as ml_dtypes.bfloat16), sharing memory."""
-    import torch
+    torch = import_torch()
 
     tensor = tensor.detach().cpu()
     if tensor.dtype == torch.bfloat16:
@@ -105,11 +129,79 @@ def torch_to_numpy(tensor: Any) -> np.ndarray:
     return tensor.numpy()
 
 
+# safetensors dtype -> bytes per element; the header cap is the safetensors library's own.
+_SAFETENSORS_ITEMSIZES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1,
+                          "U64": 8, "U32": 4, "U16": 2, "U8": 1, "BOOL": 1}
+MAX_SAFETENSORS_HEADER_BYTES = 100_000_000
+
+
+def safetensors_problem(path: str | os.PathLike) -> str | None:
+    """Why a file is not a well-formed safetensors file (header size, JSON, each tensor's dtype,
+    shape and byte range, the ranges tiling the data exactly), or None; read before the library is."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        prefix = f.read(8)
+        if len(prefix) < 8:
+            return f"{size} bytes: too short for a safetensors header"
+        header_bytes = struct.unpack("<Q", prefix)[0]
+        if header_bytes > min(size - 8, MAX_SAFETENSORS_HEADER_BYTES):
+            return f"declares a header of {header_bytes} bytes in a file of {size} (truncated, or not safetensors)"
+        try:
+            header = json.loads(f.read(header_bytes))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as error:
+            return f"header is not JSON ({error})"
+    if not isinstance(header, dict):
+        return "header is not a JSON object"
+    ranges = []
+    for key, entry in header.items():
+        if key == "__metadata__":
+            if not (isinstance(entry, dict) and all(isinstance(v, str) for v in entry.values())):
+                return "__metadata__ must map strings to strings"
+            continue
+        problem = _safetensors_entry_problem(entry, size - 8 - header_bytes)
+        if problem:
+            return f"tensor {key!r}: {problem}"
+        ranges.append(tuple(entry["data_offsets"]))
+    end = 0
+    for begin, stop in sorted(ranges):
+        if begin != end:
+            return f"tensor data leaves a gap or overlaps at byte {begin} (expected {end})"
+        end = stop
+    if 8 + header_bytes + end != size:
+        return f"tensors end at data byte {end}, but the file holds {size - 8 - header_bytes} (truncated or padded)"
+    return None
+
+
+def _safetensors_entry_problem(entry: Any, data_bytes: int) -> str | None:
+    if not isinstance(entry, dict) or entry.get("dtype") not in _SAFETENSORS_ITEMSIZES:
+        return f"expected {{dtype, shape, data_offsets}} with dtype one of {sorted(_SAFETENSORS_ITEMSIZES)}"
+    shape, offsets = entry.get("shape"), entry.get("data_offsets")
+    if not (isinstance(shape, list) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+        return f"shape {shape!r} is not a list of non-negative integers"
+    if not (isinstance(offsets, list) and len(offsets) == 2 and all(type(o) is int for o in offsets)
+            and 0 <= offsets[0] <= offsets[1]):
+        return f"data_offsets {offsets!r} are not [begin, end] with 0 <= begin <= end"
+    itemsize = _SAFETENSORS_ITEMSIZES[entry["dtype"]]
+    if math.prod(n for n in shape if n) * itemsize > data_bytes:  # numpy cannot hold it even when empty
+        return f"shape {shape} does not fit in the file's {data_bytes} bytes of tensor data"
+    nbytes = math.prod(shape) * itemsize
+    if offsets[1] - offsets[0] != nbytes:
+        return f"shape {shape} of {entry['dtype']} needs {nbytes} bytes, data_offsets give {offsets[1] - offsets[0]}"
+    return None
+
+
 def load_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """All tensors of a safetensors file, without torch."""
+    """All tensors of a safetensors file, without torch; a malformed file raises `CheckpointFileError`."""
+    from safetensors import SafetensorError
     from safetensors.numpy import load_file
 
-    return load_file(str(path))
+    problem = safetensors_problem(path)
+    if problem:
+        raise CheckpointFileError(f"{path}: not a valid safetensors file: {problem}")
+    try:
+        return load_file(str(path))
+    except SafetensorError as error:
+        raise CheckpointFileError(f"{path}: not a valid safetensors file: {error}") from None
 
 
 def strip_lightning_prefix(state_dict: Mapping[str, Any], path: str | os.PathLike = "<state dict>") -> dict[str, Any]:
@@ -149,7 +241,7 @@ def read_state_dict(path: str | os.PathLike, *, allow_unsafe_pickle: bool = Fals
 
 
 def _tensors_to_numpy(content: Any, path: Path) -> dict[str, np.ndarray]:
-    import torch
+    torch = import_torch()
 
     if not isinstance(content, Mapping):
         raise ValueError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(content).__name__}")
@@ -198,7 +290,7 @@ def atomic_output(target: str | os.PathLike, *, overwrite: bool = False) -> Iter
 
 def _torch_tensors(state_dict: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """numpy -> torch without copying; keys holding the same array share one tensor (one storage)."""
-    import torch
+    torch = import_torch()
 
     shared: dict[int, Any] = {}
     out = {}
@@ -211,7 +303,7 @@ def _torch_tensors(state_dict: Mapping[str, np.ndarray]) -> dict[str, Any]:
 
 def save_torch_bin(path: str | os.PathLike, state_dict: Mapping[str, np.ndarray]) -> None:
     """`pytorch_model.bin`: torch.save of the state dict (tied keys stored once, as torch does)."""
-    import torch
+    torch = import_torch()
 
     torch.save(_torch_tensors(state_dict), path)
 
@@ -245,7 +337,7 @@ def save_safetensors(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], 
         f.write(struct.pack("<Q", len(encoded)))
         f.write(encoded)
         for value in arrays.values():
-            f.write(memoryview(np.ascontiguousarray(value)).cast("B"))
+            f.write(np.ascontiguousarray(value).reshape(-1).view(np.uint8).data)  # bfloat16 has no buffer format
 
 
 def released_config_dict(config: EmmaConfig) -> dict[str, Any]:

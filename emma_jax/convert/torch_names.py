@@ -17,6 +17,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from emma_jax.configs import EmmaConfig
+from emma_jax.model.params import flatten, is_scanned, unflatten
 
 Dims = Mapping[str, int]
 Shape = tuple[int, ...]
@@ -217,7 +218,7 @@ def _decoder_attention(name: str) -> list[Param]:
     ]
 
 
-_WORD = "emma.scene_embeddings.image_position_embeddings.word_embeddings.weight"
+WORD_EMBEDDING_KEY = "emma.scene_embeddings.image_position_embeddings.word_embeddings.weight"
 _PROJECTION = "emma.scene_embeddings.image_position_embeddings.projection"
 _POSITION_IDS = "emma.scene_embeddings.image_position_embeddings.position_ids"
 _LONGFORMER = f"emma.encoder.layers.{ENC}.self_attn.longformer_self_attn"
@@ -230,18 +231,18 @@ TABLE: tuple[Entry, ...] = (
     *_linear("emma.scene_embeddings.obj_embedding", "scene_embeddings/obj_embedding", "D", "Fs"),
     *_layer_norm("emma.scene_embeddings.layer_norm", "scene_embeddings/layer_norm"),
     PositionIds(_POSITION_IDS),
-    Param(_WORD, "word_embeddings/embedding", VocabRows(), ("V", "D")),
+    Param(WORD_EMBEDDING_KEY, "word_embeddings/embedding", VocabRows(), ("V", "D")),
     *_linear(_PROJECTION, "image_position_projection", "D", "C"),
     # Object embeddings.
     *_linear("emma.object_embeddings.obj_embedding", "object_embeddings/obj_embedding", "D", "Fo"),
     *_layer_norm("emma.object_embeddings.layer_norm", "object_embeddings/layer_norm"),
-    Alias("emma.object_embeddings.word_embeddings.weight", _WORD),
+    Alias("emma.object_embeddings.word_embeddings.weight", WORD_EMBEDDING_KEY),
     Alias("emma.object_embeddings.image_position_embeddings.position_ids", _POSITION_IDS),
-    Alias("emma.object_embeddings.image_position_embeddings.word_embeddings.weight", _WORD),
+    Alias("emma.object_embeddings.image_position_embeddings.word_embeddings.weight", WORD_EMBEDDING_KEY),
     Alias("emma.object_embeddings.image_position_embeddings.projection.weight", f"{_PROJECTION}.weight"),
     Alias("emma.object_embeddings.image_position_embeddings.projection.bias", f"{_PROJECTION}.bias"),
     # Encoder.
-    Alias("emma.encoder.embed_tokens.weight", _WORD),
+    Alias("emma.encoder.embed_tokens.weight", WORD_EMBEDDING_KEY),
     *[
         p
         for name in ("query", "key", "value", "query_global", "key_global", "value_global")
@@ -255,7 +256,7 @@ TABLE: tuple[Entry, ...] = (
     *_layer_norm("emma.encoder.layernorm_embedding", "encoder/layernorm_embedding"),
     Param("emma.encoder.embed_text_positions.weight", "encoder/embed_text_positions/embedding", Transform(), ("Pe", "D")),
     # Decoder.
-    Alias("emma.decoder.embed_tokens.weight", _WORD),
+    Alias("emma.decoder.embed_tokens.weight", WORD_EMBEDDING_KEY),
     Param("emma.decoder.embed_positions.weight", "decoder/embed_positions/embedding", Transform(), ("Pd", "D")),
     *_decoder_attention("self_attn"),
     *_decoder_attention("encoder_attn"),
@@ -263,7 +264,7 @@ TABLE: tuple[Entry, ...] = (
     *_linear(f"emma.decoder.layers.{DEC}.fc2", f"decoder/layers_{DEC}/fc2", "D", "Fd"),
     *_layer_norm(f"emma.decoder.layers.{DEC}.final_layer_norm", f"decoder/layers_{DEC}/final_layer_norm"),
     *_layer_norm("emma.decoder.layernorm_embedding", "decoder/layernorm_embedding"),
-    Alias("lm_head.weight", _WORD),
+    Alias("lm_head.weight", WORD_EMBEDDING_KEY),
 )
 
 
@@ -485,10 +486,6 @@ def _expected_shapes(config: EmmaConfig, dims: Dims, scan_layers: bool) -> dict[
     return shapes
 
 
-def _is_scanned(flat: Mapping[str, Any]) -> bool:
-    return any(p.startswith(("encoder/layers/", "decoder/layers/")) for p in flat)
-
-
 def to_torch_state_dict(
     variables: Mapping[str, Any],
     config: EmmaConfig,
@@ -503,7 +500,7 @@ def to_torch_state_dict(
     """
     params = variables["params"] if "params" in variables else variables
     flat = flatten(_unbox(params))
-    scan_layers = _is_scanned(flat)
+    scan_layers = is_scanned(_unbox(params))
     dims = _ours_dims(config, flat)
     want = _expected_shapes(config, dims, scan_layers)
     problems = [f"missing parameter {p!r} (expected shape {s})" for p, s in want.items() if p not in flat]
@@ -549,30 +546,6 @@ def _unbox(tree: Any) -> Any:
     return meta.unbox(tree)
 
 
-def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dicts -> {'a/b/c': leaf}."""
-    flat: dict[str, Any] = {}
-    for name, value in tree.items():
-        path = f"{prefix}{name}"
-        if isinstance(value, Mapping):
-            flat.update(flatten(value, path + "/"))
-        else:
-            flat[path] = value
-    return flat
-
-
-def unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
-    """{'a/b/c': leaf} -> nested dicts."""
-    tree: dict[str, Any] = {}
-    for path, value in flat.items():
-        node = tree
-        *parents, leaf = path.split("/")
-        for name in parents:
-            node = node.setdefault(name, {})
-        node[leaf] = value
-    return tree
-
-
 def word_embedding_keys(config: EmmaConfig) -> list[str]:
     """The canonical word-embedding key first, then every torch key tied to it."""
-    return [_WORD] + [k.torch for k in expand(config) if isinstance(k.entry, Alias) and k.entry.of == _WORD]
+    return [WORD_EMBEDDING_KEY] + [k.torch for k in expand(config) if isinstance(k.entry, Alias) and k.entry.of == WORD_EMBEDDING_KEY]

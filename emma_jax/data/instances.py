@@ -21,6 +21,7 @@ import numpy as np
 SCENE_FEATURES_DIM = 1024
 REGION_FEATURES_DIM = 2048
 MAX_REGIONS_PER_FRAME = 100  # one `<vis_token_n>` per region, n = 1..100
+MAX_IMAGE_SIDE = 65535  # the largest JPEG side; also keeps hostile sizes within float32 and int32
 BOX_TOLERANCE = 1e-3  # normalised coordinates may overshoot [0, 1] by rounding only
 PIXEL_TOLERANCE = 2.0  # pixels an annotation box may overshoot its image before it is an error
 
@@ -145,9 +146,9 @@ def check_boxes(boxes: np.ndarray, *, item: str, what: str) -> None:
 
 
 def check_image_size(width: int, height: int, *, item: str) -> None:
-    """Raise unless the pixel size that boxes are divided by is positive."""
-    if width <= 0 or height <= 0:
-        raise InvalidInstanceError(f"{item}: image size {width}x{height} is not positive")
+    """Raise unless the pixel size that boxes are divided by is positive and at most `MAX_IMAGE_SIDE`."""
+    if not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
+        raise InvalidInstanceError(f"{item}: image size {width}x{height} is not within 1..{MAX_IMAGE_SIDE} pixels a side")
 
 
 def validate_frame(frame: Frame, *, item: str) -> None:

@@ -1,10 +1,11 @@
 """EMMA's tokenizers: one interface, two implementations (released byte-level BPE, sentencepiece).
 
-Both keep the 357 special tokens of `emma_jax.vocabulary` at ids 0..356 and append a downstream
-variant's tokens right after the base vocabulary, in the variant's order, as the original's
-`add_special_tokens({"additional_special_tokens": [...]})` does; with a base vocabulary of
-`vocabulary.BASE_VOCAB_SIZE` (10252: the released one, and the default of
-`launch/train_tokenizer.py`) those ids are exactly `vocabulary.VARIANTS[name].token_id(...)`.
+Both keep the 357 special tokens of `emma_jax.vocabulary` at ids 0..356 and put a downstream
+variant's tokens at `vocabulary.VARIANTS[name].token_id(...)`, 10252 + i in the variant's order,
+as the original's `add_special_tokens({"additional_special_tokens": [...]})` does after the
+released base vocabulary. One rule holds everywhere (training, fine-tuning, evaluation, the agent,
+the converter): a token's id is its row in the checkpoint. A sentencepiece model of fewer pieces
+than 10252 leaves the ids between reserved (`vocabulary.reserved_token`).
 
 `encode` returns `<s> … </s>` (ids 0 and 2) with `add_special_tokens`; `max_length` truncates on
 the right and keeps both ends, as HF's `truncation=True, max_length=...` does.
@@ -16,7 +17,7 @@ import json
 import re
 import shutil
 from pathlib import Path
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import sentencepiece as spm
 import tokenizers
@@ -29,6 +30,7 @@ HF_SPECIAL_TOKENS_FILE = "special_tokens_map.json"
 HF_CONFIG_FILE = "tokenizer_config.json"
 RELEASED_FILES = (HF_TOKENIZER_FILE, "vocab.json", "merges.txt", HF_SPECIAL_TOKENS_FILE, HF_CONFIG_FILE)
 MASK_TOKEN = "<mask>"
+MAX_TOKENIZER_FILE_BYTES = 256 << 20  # the released tokenizer.json is 2 MB
 # Pieces never merged with their neighbours, at ids 357.. of a trained sentencepiece model: the
 # released vocabulary splits "." out as its separator token, and action targets are split at it.
 ATOMIC_PIECES = (".",)
@@ -90,7 +92,7 @@ class ReleasedBpeTokenizer:
     def __init__(self, directory: str | Path, variant: str = "base"):
         self.directory = Path(directory)
         self.variant = variant
-        self._tokenizer = tokenizers.Tokenizer.from_file(str(_require(self.directory / HF_TOKENIZER_FILE)))
+        self._tokenizer = _parse_file(self.directory / HF_TOKENIZER_FILE, tokenizers.Tokenizer.from_file)
         self._base_size = self._tokenizer.get_vocab_size(with_added_tokens=False)
         self._tokenizer.add_special_tokens(_special_tokens_from_map(self.directory / HF_SPECIAL_TOKENS_FILE))
         added = vocabulary.variant(variant).added_tokens
@@ -134,15 +136,35 @@ class ReleasedBpeTokenizer:
                 shutil.copyfile(self.directory / name, directory / name)
 
 
+class TokenizerFileError(ValueError):
+    """A tokenizer file that is too large or that its parser refuses; the message names it."""
+
+
 def _require(path: Path) -> Path:
+    """`path`, if it is a file of at most `MAX_TOKENIZER_FILE_BYTES`."""
     if not path.is_file():
         raise FileNotFoundError(f"tokenizer file {path} not found")
+    if path.stat().st_size > MAX_TOKENIZER_FILE_BYTES:
+        raise TokenizerFileError(f"{path}: {path.stat().st_size} bytes, over the cap of "
+                                 f"{MAX_TOKENIZER_FILE_BYTES} for a tokenizer file")
     return path
+
+
+def _parse_file(path: Path, parse: Callable[[str], Any]) -> Any:
+    """`parse(path)` for a tokenizer file, its parser's refusal re-raised naming the file."""
+    try:
+        return parse(str(_require(path)))
+    except Exception as error:  # the parsers (protobuf, serde) raise RuntimeError, OSError or Exception
+        if isinstance(error, (FileNotFoundError, TokenizerFileError)):
+            raise
+        raise TokenizerFileError(f"{path}: not a readable tokenizer file ({error})") from None
 
 
 def _special_tokens_from_map(path: Path) -> list[tokenizers.AddedToken]:
     """Every token of a `special_tokens_map.json`, with its flags; `<mask>` lstrips as LED forces."""
-    entries = json.loads(_require(path).read_text())
+    entries = _parse_file(path, lambda name: json.loads(Path(name).read_text(encoding="utf-8")))
+    if not isinstance(entries, dict):
+        raise TokenizerFileError(f"{path}: expected a JSON object of special tokens")
     values = [value for key, value in entries.items() if key != "additional_special_tokens"]
     values += entries.get("additional_special_tokens", [])
     added = []
@@ -160,18 +182,25 @@ def _special_tokens_from_map(path: Path) -> list[tokenizers.AddedToken]:
 
 class SentencePieceTokenizer:
     """A sentencepiece BPE model from `train_sentencepiece`: special tokens at ids 0..356 as whole
-    pieces, variant tokens appended after its pieces. Special and added tokens are split out of the
-    text before the model sees it (`<mask>` swallowing the whitespace on its left, as in the
-    released vocabulary), so each is one id wherever it appears."""
+    pieces, then its pieces, then (a model of fewer than BASE_VOCAB_SIZE pieces) reserved ids up to
+    it, so that a variant's tokens take their released ids, 10252 + i, the checkpoint rows the
+    converter, the agent and every recipe use. Special and added tokens are split out of the text
+    before the model sees it (`<mask>` swallowing the whitespace on its left, as in the released
+    vocabulary), so each is one id wherever it appears."""
 
     def __init__(self, model_file: str | Path, variant: str = "base"):
         self.model_file = Path(model_file)
         self.variant = variant
-        self._sp = spm.SentencePieceProcessor(model_file=str(_require(self.model_file)))
+        self._sp = _parse_file(self.model_file, lambda name: spm.SentencePieceProcessor(model_file=name))
         _check_special_pieces(self._sp, self.model_file)
-        self._base_size = self._sp.get_piece_size()
-        added = vocabulary.variant(variant).added_tokens
-        self._added = {token: self._base_size + i for i, token in enumerate(added)}
+        self._pieces = self._sp.get_piece_size()
+        if self._pieces > vocabulary.BASE_VOCAB_SIZE:
+            raise TokenizerFileError(
+                f"{self.model_file}: {self._pieces} pieces; EMMA's base vocabulary has {vocabulary.BASE_VOCAB_SIZE} ids, "
+                "after which the downstream tokens sit: train at most that many (launch/train_tokenizer.py)"
+            )
+        spec = vocabulary.variant(variant)
+        self._added = {token: spec.token_id(token) for token in spec.added_tokens}
         self._special_ids = {vocabulary.SPECIAL_TOKENS[i]: i for i in range(vocabulary.NUM_SPECIAL_TOKENS)}
         self._split_ids = {**self._special_ids, **self._added}
         self._id_to_split = {i: token for token, i in self._split_ids.items()}
@@ -179,7 +208,13 @@ class SentencePieceTokenizer:
 
     @property
     def vocab_size(self) -> int:
-        return self._base_size + len(self._added)
+        """Ids the vocabulary spans (reserved ones included): the variant's `vocab_size`."""
+        return vocabulary.BASE_VOCAB_SIZE + len(self._added)
+
+    @property
+    def num_pieces(self) -> int:
+        """Pieces of the sentencepiece model: ids 0..num_pieces-1 (the ids up to 10252 are reserved)."""
+        return self._pieces
 
     def encode(self, text: str, *, add_special_tokens: bool = True, max_length: int | None = None) -> list[int]:
         body: list[int] = []
@@ -194,14 +229,14 @@ class SentencePieceTokenizer:
         parts: list[str] = []
         run: list[int] = []
         for token_id in (int(i) for i in ids):
-            self.id_to_token(token_id)
-            if token_id not in self._id_to_split:
+            token = self.id_to_token(token_id)
+            if token_id < self._pieces and token_id not in self._id_to_split:
                 run.append(token_id)
                 continue
             parts.append(self._sp.decode(run))
             run = []
-            if not skip_special_tokens:
-                parts.append(self._id_to_split[token_id])
+            if not (skip_special_tokens and token_id in self._id_to_split):
+                parts.append(token)  # a reserved id reads as its placeholder, as the exported files do
         parts.append(self._sp.decode(run))
         return "".join(parts)
 
@@ -216,7 +251,9 @@ class SentencePieceTokenizer:
     def id_to_token(self, token_id: int) -> str:
         if not 0 <= token_id < self.vocab_size:
             raise KeyError(f"id {token_id} is outside the vocabulary of {self.vocab_size} ids ({self.model_file})")
-        return self._id_to_split.get(token_id) or self._sp.id_to_piece(token_id)
+        if token_id in self._id_to_split:
+            return self._id_to_split[token_id]
+        return self._sp.id_to_piece(token_id) if token_id < self._pieces else vocabulary.reserved_token(token_id)
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
@@ -233,7 +270,7 @@ class SentencePieceTokenizer:
                 return "byte"
             return "special" if i < vocabulary.NUM_SPECIAL_TOKENS else "normal"
 
-        return [(self._sp.id_to_piece(i), self._sp.get_score(i), kind(i)) for i in range(self._base_size)]
+        return [(self._sp.id_to_piece(i), self._sp.get_score(i), kind(i)) for i in range(self._pieces)]
 
 
 def added_token_pattern(tokens: Sequence[str]) -> re.Pattern:
@@ -282,8 +319,9 @@ def train_sentencepiece(
     of `<unk>`, but the result cannot be exported for transformers 4.18 (`export_hf_tokenizer_files`).
     """
     input_file = _require(Path(input_file))
-    if vocab_size <= vocabulary.NUM_SPECIAL_TOKENS:
-        raise ValueError(f"vocab_size={vocab_size} must exceed the {vocabulary.NUM_SPECIAL_TOKENS} special tokens")
+    if not vocabulary.NUM_SPECIAL_TOKENS < vocab_size <= vocabulary.BASE_VOCAB_SIZE:
+        raise ValueError(f"vocab_size={vocab_size} must exceed the {vocabulary.NUM_SPECIAL_TOKENS} special tokens and be "
+                         f"at most {vocabulary.BASE_VOCAB_SIZE}, where the downstream tokens begin")
     specials = vocabulary.SPECIAL_TOKENS
     spm.SentencePieceTrainer.train(
         input=str(input_file),
@@ -335,7 +373,9 @@ def export_hf_tokenizer_files(tokenizer: Tokenizer, directory: str | Path) -> No
     The released vocabulary is copied. A sentencepiece model becomes a `tokenizer.json` using only
     what tokenizers 0.12 (the version 4.18 requires) knows: a BPE model (its pieces, and its merges
     recovered from piece order), Metaspace pre-tokenizer/decoder without prefix space, RobertaProcessing
-    and the 357 special added tokens. Decoding differs only by HF's `clean_up_tokenization`.
+    and the 357 special added tokens. A model of fewer than 10252 pieces gets unreachable placeholder
+    pieces at the reserved ids, so the original's `add_special_tokens` puts a variant's tokens at
+    10252 + i, their rows in the checkpoint. Decoding differs only by HF's `clean_up_tokenization`.
     """
     if isinstance(tokenizer, ReleasedBpeTokenizer):
         tokenizer.save(directory)
@@ -398,7 +438,8 @@ def hf_tokenizer_json(pieces: Sequence[tuple[str, float, str]]) -> dict:
         "model": {
             "type": "BPE", "dropout": None, "unk_token": unk, "continuing_subword_prefix": None,
             "end_of_word_suffix": None, "fuse_unk": True,
-            "vocab": {piece: i for i, (piece, _, _) in enumerate(pieces)},
+            "vocab": {**{piece: i for i, (piece, _, _) in enumerate(pieces)},
+                      **{vocabulary.reserved_token(i): i for i in range(len(pieces), vocabulary.BASE_VOCAB_SIZE)}},
             "merges": [f"{left} {right}" for left, right in bpe_merges(pieces)],
         },
     }  # fmt: skip

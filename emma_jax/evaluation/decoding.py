@@ -33,7 +33,7 @@ from flax.linen import meta
 from emma_jax import vocabulary
 from emma_jax.data.batch import ENCODER_INPUT_FIELDS
 from emma_jax.model import Emma
-from emma_jax.model.emma import init_variables, with_kernel_layout
+from emma_jax.model.params import with_kernel_layout
 
 _NEG_INF = -jnp.inf
 _INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)
@@ -122,44 +122,61 @@ def process_logits(
     return jnp.where(banned, _NEG_INF, logits)
 
 
-# --- validation -------------------------------------------------------------------------
+# --- a disjunctive constraint (HF 4.18 `force_words_ids`) -------------------------------
 
-def _flat_shapes(tree: Mapping[str, Any], prefix: str = "") -> dict[str, tuple[int, ...]]:
-    out = {}
-    for name, value in tree.items():
-        path = f"{prefix}{name}"
-        if isinstance(value, Mapping):
-            out.update(_flat_shapes(value, path + "/"))
-        else:
-            out[path] = tuple(value.shape)
-    return out
+class DisjunctiveConstraint(NamedTuple):
+    """HF 4.18's `DisjunctiveConstraint` over token phrases, as a trie state machine on device.
 
+    States are trie nodes (0 the root, each phrase's prefix a node) and `complete`. A token that
+    continues the current node's prefix moves to the child, or to `complete` at a leaf; any other
+    token goes back to the root (HF resets without re-reading that token); `complete` stays.
+    `children` lists each node's continuing tokens in the trie's insertion order (HF's
+    `advance()`), -1 padded; `depth` is HF's bank: tokens of the phrase matched so far.
+    """
 
-@functools.lru_cache(maxsize=8)
-def _expected_param_shapes(model: Emma) -> dict[str, tuple[int, ...]]:
-    abstract = jax.eval_shape(lambda: init_variables(model, jax.random.key(0)))
-    shapes = _flat_shapes(meta.unbox(abstract["params"]))
-    return dict(sorted(shapes.items(), key=lambda item: (item[0].count("/"), item[0])))  # top-level first
+    transitions: jax.Array  # (S, V) int32: next state of each state (S = nodes + complete) and token
+    children: jax.Array  # (S, C) int32
+    depth: jax.Array  # (S,) int32: bank; the phrase length for `complete`
+    complete: int
 
 
-def check_params(params: Mapping[str, Any], model: Emma) -> None:
-    """Refuse parameters of another config, naming every mismatching parameter and its shapes."""
-    expected = _expected_param_shapes(model)
-    got = _flat_shapes(meta.unbox(params))
-    problems = [f"missing parameter {p} {s}" for p, s in expected.items() if p not in got]
-    problems += [f"unexpected parameter {p} {s}" for p, s in got.items() if p not in expected]
-    problems += [
-        f"parameter {p} has shape {got[p]}, the config expects {s}"
-        for p, s in expected.items()
-        if p in got and got[p] != s
-    ]
-    if problems:
-        cfg = model.config
-        raise ValueError(
-            f"checkpoint does not match the model config (vocab_size {cfg.vocab_size}, d_model {cfg.d_model}, "
-            f"{cfg.encoder_layers}+{cfg.decoder_layers} layers): " + "; ".join(problems[:10])
-            + (f"; … {len(problems) - 10} more" if len(problems) > 10 else "")
-        )
+def disjunctive_constraint(phrases: Sequence[Sequence[int]], vocab_size: int) -> DisjunctiveConstraint:
+    """The constraint that the output contains one of `phrases` (HF's `force_words_ids=[phrases]`)."""
+    phrases = [list(map(int, p)) for p in phrases]
+    if not phrases or any(not p for p in phrases):
+        raise ValueError(f"a disjunctive constraint needs non-empty phrases, got {phrases}")
+    if any(t < 0 or t >= vocab_size for p in phrases for t in p):
+        raise ValueError(f"constraint phrases hold ids outside 0..{vocab_size - 1}: {phrases}")
+    nodes: dict[tuple[int, ...], int] = {(): 0}
+    for phrase in phrases:
+        for k in range(1, len(phrase)):
+            nodes.setdefault(tuple(phrase[:k]), len(nodes))
+    leaves = {tuple(p) for p in phrases}
+    if any(prefix in leaves for prefix in nodes):
+        raise ValueError(f"one constraint phrase is a prefix of another: {phrases} (HF refuses these too)")
+    complete = len(nodes)
+    transitions = np.zeros((complete + 1, vocab_size), np.int32)  # any other token: back to the root
+    transitions[complete] = complete
+    children: dict[int, list[int]] = {i: [] for i in range(complete + 1)}
+    for phrase in phrases:
+        for k, token in enumerate(phrase):
+            parent, child = nodes[tuple(phrase[:k])], nodes.get(tuple(phrase[: k + 1]), complete)
+            if token not in children[parent]:
+                children[parent].append(token)
+            transitions[parent, token] = child
+    width = max(len(c) for c in children.values())
+    table = np.full((complete + 1, width), -1, np.int32)
+    for state, tokens in children.items():
+        table[state, : len(tokens)] = tokens
+    depth = np.array([len(prefix) for prefix in nodes] + [max(map(len, phrases))], np.int32)
+    return DisjunctiveConstraint(jnp.asarray(transitions), jnp.asarray(table), jnp.asarray(depth), complete)
+
+
+def contextual_routing_constraint(vocab_size: int, variant: str = "cr", token_id: Callable[[str], int] | None = None):
+    """The CR policy's `force_words_ids`: one of `<act>|<search>` followed by a match token."""
+    token_id = token_id or vocabulary.variant(variant).token_id
+    phrases = [[token_id(kind), token_id(match)] for kind in ("<act>", "<search>") for match in vocabulary.CR_TOKENS[2:]]
+    return disjunctive_constraint(phrases, vocab_size)
 
 
 # --- the jitted loops -------------------------------------------------------------------
@@ -305,6 +322,7 @@ class _BeamState(NamedTuple):
     done: jax.Array  # (B,)
     logits: jax.Array  # (B*K, V): logits of the token at `length`
     cache: Any
+    constraint_state: jax.Array  # (B, K) each running beam's `DisjunctiveConstraint` state (0 unconstrained)
 
 
 def _keep_best_hypotheses(state: _BeamState, tokens, scores, added):
@@ -318,21 +336,24 @@ def _keep_best_hypotheses(state: _BeamState, tokens, scores, added):
     return best_tokens, best_scores, count
 
 
-def _beam_choose(state: _BeamState, process, config: DecodingConfig) -> tuple[_BeamState, jax.Array]:
-    """One HF 4.18 beam step at `length`: returns the new state and the chosen source beams (B, K)."""
+def _beam_choose(state: _BeamState, process, config: DecodingConfig, constraint: DisjunctiveConstraint | None):
+    """One HF 4.18 beam step at `length` (its `ConstrainedBeamSearchScorer` step with a
+    `constraint`): returns the new state and the chosen source beams (B, K)."""
     batch, beams, max_length = state.tokens.shape
     length = state.length
-    logprobs = process(jax.nn.log_softmax(state.logits), length)
+    logprobs = process(jax.nn.log_softmax(state.logits), length).reshape(batch, beams, -1)
     vocab = logprobs.shape[-1]
-    scores = (logprobs.reshape(batch, beams, vocab) + state.beam_scores[:, :, None]).reshape(batch, beams * vocab)
+    scores = (logprobs + state.beam_scores[:, :, None]).reshape(batch, beams * vocab)
     top_scores, top = _top_k(scores, 2 * beams)
     source, token = top // vocab, (top % vocab).astype(jnp.int32)
     is_eos = token == config.eos_token_id
     rank = jnp.arange(2 * beams)
 
-    # Finished hypotheses: an </s> among the top K candidates ends its beam.
+    # Finished hypotheses: an </s> among the top K candidates ends its beam (if it meets the constraint).
     normaliser = length.astype(jnp.float32) ** config.length_penalty
     added = is_eos & (rank < beams)[None] & ~state.done[:, None]
+    if constraint is not None:
+        added &= jnp.take_along_axis(state.constraint_state, source, axis=1) == constraint.complete
     finished = jnp.take_along_axis(state.tokens, source[:, :, None], axis=1)
     finished = jnp.where(jnp.arange(max_length) == length, config.eos_token_id, finished)
     hyp_tokens, hyp_scores, hyp_count = _keep_best_hypotheses(state, finished, top_scores / normaliser, added)
@@ -342,6 +363,12 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig) -> tuple[_B
     next_scores = jnp.take_along_axis(top_scores, choice, axis=1)
     next_source = jnp.take_along_axis(source, choice, axis=1)
     next_token = jnp.take_along_axis(token, choice, axis=1)
+    constraint_state = state.constraint_state
+    if constraint is not None:
+        next_scores, next_source, next_token = _constrained_candidates(state, constraint, logprobs, next_scores, next_source, next_token)
+        previous = jnp.take_along_axis(state.constraint_state, next_source, axis=1)
+        constraint_state = constraint.transitions[previous, next_token]
+
     done = state.done[:, None]
     next_scores = jnp.where(done, 0.0, next_scores)
     next_source = jnp.where(done, 0, next_source)
@@ -352,7 +379,6 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig) -> tuple[_B
     # A row is done when its K hypotheses all beat the best score still reachable now.
     best_now = top_scores[:, 0] / normaliser
     worst_kept = hyp_scores[:, -1]
-    done = state.done | ((hyp_count >= beams) & (worst_kept >= best_now))
     new_state = state._replace(
         length=length + 1,
         tokens=tokens,
@@ -360,12 +386,58 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig) -> tuple[_B
         hyp_tokens=hyp_tokens,
         hyp_scores=hyp_scores,
         hyp_count=hyp_count,
-        done=done,
+        done=state.done | ((hyp_count >= beams) & (worst_kept >= best_now)),
+        constraint_state=constraint_state,
     )
     return new_state, next_source
 
 
-def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis):
+def _constrained_candidates(state: _BeamState, constraint: DisjunctiveConstraint, logprobs, scores, source, token):
+    """HF 4.18 `step_sentence_constraint`: the K beams from the top-K candidates (B, K) and the
+    tokens that advance each beam's constraint, banked by constraint progress and taken round-robin
+    from the banks.
+
+    As in 4.18, an advancing candidate is scored by its token's log-prob alone (`scores_for_all_vocab`
+    holds no beam score there); a candidate whose sequence is already among the others is dropped.
+    """
+    batch, beams, _ = state.tokens.shape
+    states = state.constraint_state
+    topk_states = constraint.transitions[jnp.take_along_axis(states, source, axis=1), token]
+
+    advance = constraint.children[states]  # (B, K, C) tokens that advance each beam's constraint
+    width = advance.shape[-1]
+    same = jnp.all(state.tokens[:, :, None, :] == state.tokens[:, None, :, :], axis=-1)  # (B, K, K)
+    earlier_twin = jnp.any(same & (jnp.arange(beams)[None, :] < jnp.arange(beams)[:, None]), axis=-1)
+    twin_of_source = jnp.take_along_axis(same, jnp.broadcast_to(source[:, None, :], same.shape), axis=2)
+    among_topk = jnp.any(twin_of_source[:, :, None, :] & (advance[..., None] == token[:, None, None, :]), axis=-1)
+    valid = (advance >= 0) & (states != constraint.complete)[..., None] & ~earlier_twin[..., None] & ~among_topk
+    safe = jnp.maximum(advance, 0)
+    advance_scores = jnp.take_along_axis(logprobs, safe, axis=2)
+    advance_states = constraint.transitions[states[..., None], safe]
+
+    flat = lambda x: x.reshape(batch, beams * width)  # noqa: E731
+    all_scores = jnp.concatenate([scores, flat(advance_scores)], axis=1)
+    all_tokens = jnp.concatenate([token, flat(safe)], axis=1)
+    all_source = jnp.concatenate([source, flat(jnp.broadcast_to(jnp.arange(beams)[None, :, None], advance.shape))], axis=1)
+    all_valid = jnp.concatenate([jnp.ones_like(token, bool), flat(valid)], axis=1)
+    banks = constraint.depth[jnp.concatenate([topk_states, flat(advance_states)], axis=1)]
+
+    # Sorted by bank * 100 + score, best first; then the i-th best of each bank run before any (i+1)-th.
+    zipped = jnp.where(all_valid, banks * 100.0 + all_scores, 0.0)
+    positions = jnp.arange(all_scores.shape[1])
+    order = jnp.lexsort((jnp.broadcast_to(positions, zipped.shape), -zipped, ~all_valid), axis=-1)
+    sorted_banks = jnp.take_along_axis(banks, order, axis=1)
+    starts = jnp.concatenate([jnp.ones((batch, 1), bool), sorted_banks[:, 1:] != sorted_banks[:, :-1]], axis=1)
+    run_start = jax.lax.cummax(jnp.where(starts, positions, 0), axis=1)
+    increments = jnp.where(jnp.take_along_axis(all_valid, order, axis=1), positions - run_start, positions.size)
+    picked = jnp.take_along_axis(order, jnp.argsort(increments, axis=1, stable=True)[:, :beams], axis=1)
+
+    keep = ~jnp.any(valid, axis=(1, 2))[:, None]  # no advancing candidate: HF leaves the top-K as they are
+    pick = lambda full, original: jnp.where(keep, original, jnp.take_along_axis(full, picked, axis=1))  # noqa: E731
+    return pick(all_scores, scores), pick(all_source, source), pick(all_tokens, token)
+
+
+def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis, constraint):
     beams = config.num_beams
     batch, prefix_length = prefix.shape
     expand = lambda x: None if x is None else jnp.repeat(x, beams, axis=0)
@@ -375,6 +447,10 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     encoder_states, encoder_mask, cross_mask = expand(encoder_states), expand(encoder_mask), expand(cross_mask)
     tokens = jnp.full((batch, beams, config.max_length), config.pad_token_id, jnp.int32)
     tokens = tokens.at[:, :, :prefix_length].set(prefix[:, None, :])
+    constraint_state = jnp.zeros((batch, beams), jnp.int32)
+    if constraint is not None:  # the prefix's tokens count, as HF resets the state on the whole sequence
+        for k in range(prefix_length):
+            constraint_state = constraint.transitions[constraint_state, jnp.broadcast_to(prefix[:, k : k + 1], (batch, beams))]
     state = _BeamState(
         length=jnp.asarray(prefix_length, jnp.int32),
         tokens=tokens,
@@ -385,11 +461,12 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
         done=jnp.zeros(batch, bool),
         logits=logits,
         cache=cache,
+        constraint_state=constraint_state,
     )
     row_offsets = (jnp.arange(batch) * beams)[:, None]
 
     def advance(s: _BeamState) -> _BeamState:
-        s, source = _beam_choose(s, process, config)
+        s, source = _beam_choose(s, process, config, constraint)
         return s._replace(cache=_reorder_self_cache(s.cache, (row_offsets + source).reshape(-1), batch_axis))
 
     def cond(s: _BeamState):
@@ -402,10 +479,14 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
 
     state = jax.lax.while_loop(cond, body, advance(state))
 
-    # Rows still open at max_length add their running beams, then the best hypothesis wins.
+    # Rows still open at max_length add their running beams (with a constraint: those that meet
+    # it, or all if none does), then the best hypothesis wins.
     final_scores = state.beam_scores / state.length.astype(jnp.float32) ** config.length_penalty
-    open_rows = jnp.broadcast_to(~state.done[:, None], final_scores.shape)
-    hyp_tokens, hyp_scores, _ = _keep_best_hypotheses(state, state.tokens, final_scores, open_rows)
+    open_beams = jnp.broadcast_to(~state.done[:, None], final_scores.shape)
+    if constraint is not None:
+        met = state.constraint_state == constraint.complete
+        open_beams &= met | ~jnp.any(met, axis=1, keepdims=True)
+    hyp_tokens, hyp_scores, _ = _keep_best_hypotheses(state, state.tokens, final_scores, open_beams)
     return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
 
 
@@ -434,7 +515,7 @@ def prepare(model: Emma, params: Mapping[str, Any]) -> tuple[Emma, Any]:
 
 
 @functools.partial(jax.jit, static_argnames=("model", "config", "prefix_length", "search"))
-def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, *, config, prefix_length, search):
+def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, constraint, *, config, prefix_length, search):
     params = _matrices_in_compute_dtype(params, model.dtype)
     encoder_states = _encode(model, params, inputs)
     encoder_mask = inputs["attention_mask"]
@@ -446,7 +527,8 @@ def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, *, 
     process = functools.partial(process_logits, config=config, prefix_length=prefix_length, forbidden=forbidden, allowed=allowed)
     if search == "greedy":
         return _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process)
-    return _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, 1 if model.scan_layers else 0)
+    batch_axis = 1 if model.scan_layers else 0
+    return _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis, constraint)
 
 
 # --- the host-side entry point ----------------------------------------------------------
@@ -512,6 +594,7 @@ def generate(
     decoder_prefix: np.ndarray | None = None,
     forbidden_token_ids: Sequence[int] = (),
     allowed_tokens: np.ndarray | None = None,
+    constraint: DisjunctiveConstraint | None = None,
     search: str | None = None,
 ) -> DecodeOutput:
     """Decode a batch (the batch contract's encoder fields; other keys are ignored).
@@ -520,11 +603,17 @@ def generate(
         with the start token); default the start token alone. `config.max_length` counts it.
     forbidden_token_ids: ids never generated.
     allowed_tokens: (K, V) or (B, K, V) bool; row k lists the ids allowed as the k-th generated token.
+    constraint: the output must contain one of its phrases (`disjunctive_constraint`; HF's
+        `force_words_ids=[phrases]`, constrained beam search); needs num_beams >= 2, as HF.
     search: "greedy" or "beam"; by default greedy for one beam, as HF chooses.
     """
     search = search or ("greedy" if config.num_beams == 1 else "beam")
     if search not in ("greedy", "beam") or (search == "greedy" and config.num_beams != 1):
         raise ValueError(f"search must be 'beam', or 'greedy' with num_beams 1; got {search!r} with {config.num_beams} beams")
+    if constraint is not None and (search != "beam" or config.num_beams < 2):
+        raise ValueError(f"a constraint needs beam search with num_beams >= 2 (HF's constrained beam search); got {config.num_beams}")
+    if constraint is not None and constraint.transitions.shape[1] != model.config.vocab_size:
+        raise ValueError(f"the constraint covers {constraint.transitions.shape[1]} ids, the model {model.config.vocab_size}")
     positions = model.config.max_decoder_position_embeddings
     if config.max_length > positions:
         raise ValueError(f"max_length {config.max_length} exceeds the model's {positions} decoder positions")
@@ -547,6 +636,7 @@ def generate(
         cross_mask,
         _forbidden_mask(forbidden_token_ids, vocab_size),
         _allowed_mask(allowed_tokens, batch_size, vocab_size),
+        constraint,
         config=config,
         prefix_length=int(prefix.shape[1]),
         search=search,

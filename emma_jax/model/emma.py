@@ -79,7 +79,7 @@ class Emma(nn.Module):
     remat: bool = False
     vocab_pad_multiple: int = 1
     attention_impl: str = "dense"  # or "banded": O(S·window) encoder attention, same result
-    kernel_layout: str = "in_out"  # or "out_in", torch's (out, in), for decoding: `with_kernel_layout`
+    kernel_layout: str = "in_out"  # or "out_in", torch's (out, in), for decoding: `params.with_kernel_layout`
 
     def setup(self):
         cfg = self.config
@@ -275,34 +275,3 @@ def dummy_inputs(
 def init_variables(model: Emma, rng: jax.Array, **sizes) -> dict:
     """Boxed (logically partitioned) variables of `model`, from `dummy_inputs`."""
     return model.init(rng, **dummy_inputs(model.config, **sizes))
-
-
-def _param_axis_names(model: Emma) -> dict[tuple, tuple[str, ...]]:
-    """Each parameter's logical axis names, keyed by its path."""
-    boxed = jax.eval_shape(lambda: init_variables(model, jax.random.key(0)))["params"]
-    is_box = lambda x: isinstance(x, nn.Partitioned)
-    return {path: box.names for path, box in jax.tree_util.tree_leaves_with_path(boxed, is_leaf=is_box)}
-
-
-def with_kernel_layout(model: Emma, params: Any, kernel_layout: str) -> tuple[Emma, Any]:
-    """`model` under another `kernel_layout`, and `params` (unboxed) with each kernel's axes moved to it.
-
-    Axes are matched by their logical names, so the same function undoes it. The two pairs
-    compute the same function; only the matmuls' operand layout differs.
-    """
-    target = model.clone(kernel_layout=kernel_layout)
-    if kernel_layout == model.kernel_layout:
-        return target, params
-    source_names, target_names = _param_axis_names(model), _param_axis_names(target)
-
-    def relayout(path, x):
-        if path not in source_names:
-            raise ValueError(f"parameter {jax.tree_util.keystr(path)} is not one of the model's (see decoding.check_params)")
-        source, names = source_names[path], target_names[path]
-        if source == names:
-            return x
-        if len(set(source)) != len(source):
-            raise ValueError(f"parameter {jax.tree_util.keystr(path)} repeats an axis name {source}; cannot relayout it")
-        return jnp.transpose(x, [source.index(name) for name in names])
-
-    return target, jax.tree_util.tree_map_with_path(relayout, params)

@@ -20,6 +20,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from emma_jax.configs import EmmaConfig
+from emma_jax.model.params import strip_vocabulary_padding, unstack_layers
 from emma_jax.training.state import TrainState
 
 _TMP_STEP = re.compile(r"^(\d+)\.orbax-checkpoint-tmp")
@@ -129,29 +130,6 @@ class Checkpointer:
 def _short(error: Exception) -> str:
     text = f"{type(error).__name__}: {error}"
     return text if len(text) < 300 else text[:300] + "…"
-
-
-def strip_vocabulary_padding(params: dict[str, Any], vocab_size: int) -> dict[str, Any]:
-    """Params with the word embedding and `final_logits_bias` cut to `vocab_size` rows."""
-    out = dict(params)
-    out["word_embeddings"] = {**params["word_embeddings"], "embedding": params["word_embeddings"]["embedding"][:vocab_size]}
-    out["final_logits_bias"] = params["final_logits_bias"][..., :vocab_size]
-    return out
-
-
-def unstack_layers(params: dict[str, Any]) -> dict[str, Any]:
-    """Scanned `encoder/layers` and `decoder/layers` stacks as `layers_{i}` subtrees."""
-    out = dict(params)
-    for stack in ("encoder", "decoder"):
-        group = dict(out[stack])
-        if "layers" not in group:
-            continue
-        layers = group.pop("layers")
-        count = jax.tree.leaves(layers)[0].shape[0]
-        for i in range(count):
-            group[f"layers_{i}"] = jax.tree.map(lambda x, i=i: x[i], layers)
-        out[stack] = group
-    return out
 
 
 def load_params(checkpoint_dir: str | os.PathLike, step: int | None = None) -> tuple[dict[str, Any], EmmaConfig]:

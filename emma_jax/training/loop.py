@@ -22,9 +22,11 @@ import ml_collections
 import numpy as np
 import optax
 
+from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
 from emma_jax.model import Emma, init_variables
+from emma_jax.model import params as model_params
 from emma_jax.training import checkpoints, parallel
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
@@ -204,67 +206,42 @@ def restore_target(setup: Setup) -> TrainState:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=single), setup.abstract_state)
 
 
-def load_init_params(path: str) -> dict:
-    """Unscanned params with exactly vocab_size rows from our checkpoint directory (a workdir or
-    its `checkpoints/`) or, through the converter, from an original-format checkpoint."""
-    for directory in (os.path.join(path, "checkpoints"), path):
-        if os.path.isdir(directory) and checkpoints.Checkpointer(directory, asynchronous=False).complete_steps():
-            return checkpoints.load_params(directory)[0]
-    from emma_jax.convert.original import import_original
+@dataclasses.dataclass(frozen=True)
+class InitParams:
+    """Parameters a fresh run starts from (fine-tuning): unscanned, exactly `config.vocab_size`
+    rows, with the model config they were trained with and where they came from."""
 
-    variables, _, _ = import_original(path)
-    return variables["params"]
+    params: Any
+    config: EmmaConfig
+    source: str
 
 
-def with_init_params(setup: Setup, state: TrainState, init_checkpoint: str) -> TrainState:
-    """`state` with parameters from another run (fine-tuning): vocabulary rows copied, new rows kept."""
-    loaded = load_init_params(init_checkpoint)
+def architecture_differences(ours: EmmaConfig, theirs: EmmaConfig) -> list[str]:
+    """`field ours vs theirs` for every config field but the vocabulary that two models differ in."""
+    a, b = ours.to_dict(), theirs.to_dict()
+    return [f"{k} {b.get(k)} (init) vs {a.get(k)} (this run)" for k in sorted(set(a) | set(b))
+            if k != "vocab_size" and a.get(k) != b.get(k)]
+
+
+def with_init_params(setup: Setup, state: TrainState, init: InitParams, seed: int) -> TrainState:
+    """`state` with the parameters of another run: rows moved to this run's vocabulary by token
+    (old rows bitwise, new tokens N(0, init_std), `final_logits_bias` zero), as the original's
+    `resize_token_embeddings`."""
+    differences = architecture_differences(setup.model_config, init.config)
+    if differences:
+        raise ValueError(f"init checkpoint {init.source} is another architecture: " + "; ".join(differences))
+    target = vocabulary.variant_for_size(setup.model_config.vocab_size)
+    params, _ = model_params.resize_vocabulary(
+        init.params, init.config, target, seed=seed, vocab_pad_multiple=setup.model.vocab_pad_multiple
+    )
+    if setup.model.scan_layers:
+        params = model_params.stack_layers(params)
+    model_params.check_params(params, setup.model)
     host = jax.device_get(host_state(setup, state))
-    params = resize_into(host.params, loaded, setup.model.scan_layers)
-    fresh = create_train_state(params, setup.optimizer.tx, host.rng)
+    fresh = create_train_state(jax.tree.map(lambda x, t: np.asarray(x, t.dtype), params, host.params), setup.optimizer.tx, host.rng)
     if setup.pmap:
         return parallel.replicate_state(fresh)
     return jax.device_put(fresh, setup.state_shardings)
-
-
-def resize_into(target: dict, loaded: dict, scan_layers: bool) -> dict:
-    """`loaded` params (unscanned, V_old rows) in the layout of `target`; rows beyond V_old keep
-    `target`'s values (a vocabulary resize: new token rows initialised fresh, bias padded with 0)."""
-    if scan_layers:
-        loaded = stack_layers(loaded)
-    flat_target = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(target)}
-    flat_loaded = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(loaded)}
-    if set(flat_target) != set(flat_loaded):
-        raise ValueError(
-            f"init checkpoint does not match the model: missing {sorted(set(flat_target) - set(flat_loaded))[:5]}, "
-            f"unexpected {sorted(set(flat_loaded) - set(flat_target))[:5]}"
-        )
-
-    def merge(path, t):
-        src = np.asarray(flat_loaded[jax.tree_util.keystr(path)], t.dtype)
-        if src.shape == t.shape:
-            return src
-        if src.shape[1:] != t.shape[1:] or src.shape[0] > t.shape[0]:
-            raise ValueError(f"init checkpoint {jax.tree_util.keystr(path)}: shape {src.shape} does not fit {t.shape}")
-        out = np.asarray(t).copy()
-        out[: src.shape[0]] = src
-        if jax.tree_util.keystr(path).endswith("['final_logits_bias']"):
-            out[src.shape[0]:] = 0
-        return out
-
-    return jax.tree_util.tree_map_with_path(merge, target)
-
-
-def stack_layers(params: dict) -> dict:
-    """Inverse of `checkpoints.unstack_layers`: `layers_{i}` subtrees as one stacked `layers`."""
-    out = dict(params)
-    for stack in ("encoder", "decoder"):
-        group = dict(out[stack])
-        names = sorted((k for k in group if k.startswith("layers_")), key=lambda k: int(k.split("_")[1]))
-        if names:
-            group["layers"] = jax.tree.map(lambda *xs: np.stack(xs), *[group.pop(k) for k in names])
-        out[stack] = group
-    return out
 
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -341,15 +318,15 @@ def train(
     config: ml_collections.ConfigDict,
     workdir: str,
     *,
-    init_checkpoint: str | None = None,
+    load_init: Callable[[], InitParams] | None = None,
     on_step: Callable[[int], None] | None = None,
 ) -> TrainResult:
     """Train (or resume from the workdir's checkpoints) to `train.num_steps`.
 
-    A fresh run starts from `init_checkpoint`, else `downstream.init_checkpoint`, else random.
+    A fresh run starts from `load_init()` (e.g. `emma_jax.convert.load_init_checkpoint` of a
+    path; a resumed run never calls it), else from random parameters.
     """
     setup = build(config)
-    init_checkpoint = init_checkpoint or config.downstream.init_checkpoint or None
     t = config.train
     train_data, val_batches = make_datasets(config, setup.model_config, workdir)
     checkpointer = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=t.keep_checkpoints)
@@ -363,9 +340,10 @@ def train(
         logger.info("resumed from step %d of %s", restored.step, checkpointer.directory)
     else:
         state = initial_state(setup, t.seed)
-        if init_checkpoint:
-            state = with_init_params(setup, state, init_checkpoint)
-            logger.info("initialised parameters from %s", init_checkpoint)
+        if load_init is not None:
+            init = load_init()
+            state = with_init_params(setup, state, init, t.seed)
+            logger.info("initialised parameters from %s", init.source)
     step = int(jax.device_get(host_state(setup, state).step))
     last_saved = restored.step if restored is not None else None
 

@@ -15,7 +15,7 @@ from emma_jax.configs import EmmaConfig, get_preset
 from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
-from emma_jax.training.optimizer import DECAY_MASKS, OptimizerConfig
+from emma_jax.training.optimizer import DECAY_MASKS, SCHEDULES, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
 
 PARALLEL_MODES = ("jit", "pmap")
@@ -82,8 +82,9 @@ def default_config() -> ml_collections.ConfigDict:
         eps=1e-8,
         weight_decay=0.01,
         decay_mask="original",  # or "conventional"
+        schedule="linear",  # HF's names: "linear", "constant_with_warmup", "constant"
         clip_norm=1.0,
-        freeze_pad_row=True,  # pretraining: pad row has padding_idx; False after a vocabulary resize
+        freeze_pad_row=False,  # the original trains the pad row (its tied LM head's gradient); True fixes it
     )
     c.downstream = downstream_settings()  # the DTC recipes' settings (configs/dtc_*.py)
     c.parallel = dict(
@@ -100,8 +101,7 @@ def default_config() -> ml_collections.ConfigDict:
 def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigDict:
     """The start of a DTC recipe (configs/dtc_*.py): `preset` fine-tuned as the paper does (10K
     steps, batch 256, AdamW 1e-4, weight decay 0.01, 1K warm-up, label smoothing 0.1) on the
-    `simbot` source, with these `downstream` settings. The pad row trains: a resized vocabulary
-    has no padding row. `recipe` ("paper" or "original") is checked here; the recipe file applies
+    `simbot` source, with these `downstream` settings. `recipe` ("paper" or "original") is checked here; the recipe file applies
     the original's differences."""
     if recipe not in DTC_RECIPES:
         raise ValueError(f"unknown recipe {recipe!r}; expected one of {DTC_RECIPES}")
@@ -110,7 +110,6 @@ def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigD
     c.data.source = "simbot"  # with downstream.train_db/valid_db/features_dir/arena_definitions, data.tokenizer
     c.train.num_steps, c.train.batch_size, c.train.label_smoothing = 10_000, 256, 0.1
     c.optimizer.peak_learning_rate, c.optimizer.warmup_steps, c.optimizer.weight_decay = 1e-4, 1_000, 0.01
-    c.optimizer.freeze_pad_row = False
     c.downstream.update(downstream_settings(**downstream))
     return c
 
@@ -143,6 +142,7 @@ def optimizer_config(config: ml_collections.ConfigDict, vocab_size: int) -> Opti
         eps=o.eps,
         weight_decay=o.weight_decay,
         decay_mask=o.decay_mask,
+        schedule=o.schedule,
         clip_norm=o.clip_norm,
         freeze_pad_row=o.freeze_pad_row,
         vocab_size=vocab_size,
@@ -156,6 +156,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError("; ".join(problems))
     choices = {
         "optimizer.decay_mask": (config.optimizer.decay_mask, DECAY_MASKS),
+        "optimizer.schedule": (config.optimizer.schedule, SCHEDULES),
         "parallel.mode": (config.parallel.mode, PARALLEL_MODES),
         "data.source": (config.data.source, DATA_SOURCES),
         "data.mixing": (config.data.mixing, MIXING),

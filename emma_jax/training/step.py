@@ -44,7 +44,7 @@ def microbatch_grads(
         out = model.apply(
             {"params": p}, **model_inputs(micro), example_ids=ids, deterministic=False, rngs={"dropout": rng}
         )
-        terms = sequence_loss_terms(out.logits, micro["labels"], micro["task_id"], label_smoothing=label_smoothing)
+        terms = sequence_loss_terms(out.logits, micro["labels"], micro.get("task_id"), label_smoothing=label_smoothing)
         return terms.loss_sum, terms
 
     grad_fn = jax.grad(loss_fn, has_aux=True)
@@ -104,5 +104,5 @@ def eval_step(
 ) -> LossTerms:
     """LossTerms of `batch` without dropout (validation loss)."""
     out = model.apply({"params": params}, **model_inputs(batch), deterministic=True)
-    terms = sequence_loss_terms(out.logits, batch["labels"], batch["task_id"], label_smoothing=label_smoothing)
+    terms = sequence_loss_terms(out.logits, batch["labels"], batch.get("task_id"), label_smoothing=label_smoothing)
     return terms if axis_name is None else lax.psum(terms, axis_name)

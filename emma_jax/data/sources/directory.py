@@ -18,7 +18,10 @@ Annotation boxes are normalised xyxy in [0, 1]; frame boxes are pixels, as extra
 
 from __future__ import annotations
 
+import io
 import json
+import math
+import zipfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -41,26 +44,62 @@ from emma_jax.data.sources.errors import (
     SkipReport,
     handle,
 )
+from emma_jax.data.sources.zip_members import member_problem, read_member
 
 ANNOTATIONS_FILE = "annotations.jsonl"
 FEATURES_DIR = "features"
 _REQUIRED_ARRAYS = ("scene_features", "region_features", "boxes", "width", "height")
+MAX_NPZ_MEMBER_BYTES = 256 << 20  # one frame's array; real ones are under 1 MB
+
+
+def _npy_problem(data: bytes) -> str | None:
+    """Why an `.npy` member must not be loaded (header, dtype, or a size its bytes do not hold)."""
+    stream = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version not in ((1, 0), (2, 0)):
+            return f"unsupported .npy version {version}"
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(stream)
+    except (ValueError, SyntaxError, TypeError) as error:
+        return f"unreadable .npy header ({error})"
+    if dtype.kind not in "fiub":
+        return f"dtype {dtype} is not numeric"
+    if stream.tell() + math.prod(shape) * dtype.itemsize != len(data):
+        return f"shape {shape} of {dtype} does not match its {len(data) - stream.tell()} bytes"
+    return None
+
+
+def read_npz_arrays(path: Path, *, item: str) -> dict[str, np.ndarray]:
+    """The arrays of an `.npz` file we did not write: members capped before reading, headers
+    checked against their bytes before numpy allocates, no pickles."""
+    arrays = {}
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                problem = member_problem(info, max_bytes=MAX_NPZ_MEMBER_BYTES)
+                data = read_member(archive, info) if problem is None else b""
+                problem = problem or _npy_problem(data)
+                if problem:
+                    raise InvalidInstanceError(f"{item}: feature file {path}: {problem}")
+                arrays[info.filename.removesuffix(".npy")] = np.load(io.BytesIO(data), allow_pickle=False)
+    except InvalidInstanceError:
+        raise
+    except Exception as error:  # anything else that parsing hostile bytes raises is the file's fault
+        raise InvalidInstanceError(f"{item}: cannot read feature file {path} ({error!r})") from None
+    return arrays
 
 
 def read_frame_npz(path: Path, *, item: str) -> Frame:
     """One frame file -> a validated `Frame` (boxes divided by its width and height)."""
     if not path.is_file():
         raise MissingFeaturesError(f"{item}: feature file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as arrays:
-            missing = [k for k in _REQUIRED_ARRAYS if k not in arrays]
-            if missing:
-                raise InvalidInstanceError(f"{item}: feature file {path} lacks arrays {missing}")
-            values = {k: arrays[k] for k in arrays.files}
-    except (OSError, ValueError) as error:
-        if isinstance(error, InvalidInstanceError):
-            raise
-        raise InvalidInstanceError(f"{item}: cannot read feature file {path} ({error!r})") from None
+    values = read_npz_arrays(path, item=item)
+    missing = [k for k in _REQUIRED_ARRAYS if k not in values]
+    if missing:
+        raise InvalidInstanceError(f"{item}: feature file {path} lacks arrays {missing}")
+    if values["width"].size != 1 or values["height"].size != 1:
+        raise InvalidInstanceError(f"{item}: feature file {path}: width and height must be single numbers")
     width, height = int(values["width"]), int(values["height"])
     check_image_size(width, height, item=f"{item} ({path})")
     region_features = values["region_features"].astype(np.float32)
@@ -133,9 +172,16 @@ def read_directory(
 def _line_to_instance(line: str, root: Path, *, item: str) -> Instance:
     try:
         entry = json.loads(line)
-        instance_id, features = str(entry["instance_id"]), entry["features"]
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        instance_id, features = str(entry["instance_id"]), list(entry["features"])
+    except (json.JSONDecodeError, RecursionError, KeyError, TypeError) as error:
         raise InvalidInstanceError(f"{item}: not an instance line ({error!r})") from None
     item = f"{item} (instance {instance_id!r})"
+    if not all(isinstance(name, str) for name in features):
+        raise InvalidInstanceError(f"{item}: 'features' must list frame file names")
     frames = tuple(read_frame_npz(root / name, item=f"{item} frame {k}") for k, name in enumerate(features))
-    return instance_from_json(instance_id, entry, frames)
+    try:
+        return instance_from_json(instance_id, entry, frames)
+    except InvalidInstanceError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as error:
+        raise InvalidInstanceError(f"{item}: malformed annotations ({error!r})") from None

@@ -10,9 +10,6 @@ COCO file serves a Visual Genome annotation. (The original divides by the featur
 
 from __future__ import annotations
 
-import json
-import lzma
-import sqlite3
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -40,20 +37,25 @@ from emma_jax.data.sources.errors import (
     SkipReport,
     handle,
 )
+from emma_jax.data.sources.sqlite_rows import count_rows, decode_json_row, iter_rows
 from emma_jax.data.sources.torch_pickle import TorchFileError, load_torch_file
 
-_FEATURE_KEYS = ("bbox_features", "bbox_coords", "cnn_features", "width", "height")
+_ARRAY_KEYS = ("bbox_features", "bbox_coords", "cnn_features")
+_FEATURE_KEYS = (*_ARRAY_KEYS, "width", "height")
+
+
+def _is_numeric_array(value: Any) -> bool:
+    """A tensor read from the file (never a nested list: a small pickle can share one list a
+    million times, and `np.asarray` would expand it)."""
+    return isinstance(value, np.ndarray) and (value.dtype.kind in "fiub")
 
 
 def decode_row_data(data: bytes, *, item: str) -> dict[str, Any]:
     """xz-compressed JSON (possibly JSON inside a JSON string) -> the instance dict."""
     try:
-        value: Any = lzma.decompress(data) if bytes(data[:6]) == b"\xfd7zXZ\x00" else bytes(data)
-        value = json.loads(value)
-        while isinstance(value, str):
-            value = json.loads(value)
-    except (lzma.LZMAError, json.JSONDecodeError, UnicodeDecodeError, TypeError) as error:
-        raise InvalidInstanceError(f"{item}: cannot decode the row's data ({error!r})") from None
+        value = decode_json_row(data)
+    except ValueError as error:
+        raise InvalidInstanceError(f"{item}: cannot decode the row's data ({error})") from None
     if not isinstance(value, dict) or "dataset" not in value:
         raise InvalidInstanceError(f"{item}: decoded data is a {type(value).__name__} without a 'dataset' entry")
     return value
@@ -65,6 +67,12 @@ def frame_from_features(features: Any, *, item: str) -> Frame:
     missing = [k for k in _FEATURE_KEYS if not isinstance(features, Mapping) or k not in features]
     if missing:
         raise InvalidInstanceError(f"{item}: the feature dict lacks {missing}")
+    not_arrays = [
+        k for k in (*_ARRAY_KEYS, "bbox_probas") if features.get(k) is not None and not _is_numeric_array(features[k])
+    ]
+    not_sizes = [k for k in ("width", "height") if not isinstance(features[k], (int, np.integer))]
+    if not_arrays or not_sizes:
+        raise InvalidInstanceError(f"{item}: {not_arrays + not_sizes} are not numeric tensors and integer sizes")
     width, height = int(features["width"]), int(features["height"])
     check_image_size(width, height, item=item)
     probas = features.get("bbox_probas")
@@ -168,8 +176,7 @@ def convert_db_instance(raw: Mapping[str, Any], *, instance_id: str, features_ro
 
 def count_db_rows(db_path: str | Path) -> int:
     """Number of rows in an instance database."""
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
-        return db.execute("SELECT COUNT(*) FROM dataset").fetchone()[0]
+    return count_rows(db_path, "instance database")
 
 
 def read_instance_db(
@@ -179,21 +186,22 @@ def read_instance_db(
     policy: ErrorPolicy = ErrorPolicy(),
     report: SkipReport | None = None,
 ) -> Iterator[Instance]:
-    """Yield every valid instance of `db_path` in `data_id` order; bad rows raise or are counted in `report`."""
+    """Yield every valid instance of `db_path` in `data_id` order; bad rows raise or are counted in `report`.
+
+    A file that is not an instance database raises `DatabaseFileError` naming it.
+    """
     db_path, features_root = Path(db_path), Path(features_root)
-    if not db_path.is_file():
-        raise FileNotFoundError(f"instance database {db_path} does not exist")
     report = report if report is not None else SkipReport()
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as db:
-        rows = db.execute("SELECT data_id, example_id, data FROM dataset ORDER BY data_id").fetchall()
-    for data_id, example_id, data in rows:
+    for data_id, example_id, data in iter_rows(db_path, "instance database"):
         item = f"{db_path.name} row data_id={data_id} ({example_id})"
         try:
             raw = decode_row_data(data, item=item)
             yield convert_db_instance(raw, instance_id=str(example_id), features_root=features_root)
         except MissingFeaturesError as error:
             handle(error, MISSING_FEATURES, policy, report)
-        except (KeyError, TypeError, ValueError) as error:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as error:
             if not isinstance(error, InvalidInstanceError):
-                error = InvalidInstanceError(f"{item}: malformed instance ({error!r})")
+                error = InvalidInstanceError(f"malformed instance ({error!r})")
+            if not str(error).startswith(item):
+                error = InvalidInstanceError(f"{item}: {error}")
             handle(error, INVALID, policy, report)

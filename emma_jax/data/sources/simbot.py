@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import lzma
 import re
-import sqlite3
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -25,9 +23,9 @@ import numpy as np
 
 from emma_jax.data.instances import Frame, InvalidInstanceError
 from emma_jax.data.sources.instance_db import frame_from_features, load_feature_file
+from emma_jax.data.sources.sqlite_rows import decode_json_row, iter_rows
 
 ARENA_IMAGE_SIZE = 300  # width = height of every arena frame (arena_definitions.json)
-XZ_MAGIC = b"\xfd7zXZ\x00"
 
 DIRECTION_ACTIONS = frozenset({"Look", "Move", "Rotate", "Turn"})
 # Every action type of the arena (arena_definitions `action_list`) plus the synthetic Search.
@@ -175,8 +173,17 @@ class ObjectNames:
 
     @classmethod
     def from_arena_definitions(cls, path: str | Path) -> "ObjectNames":
-        """Load the tables from the original's `arena_definitions.json`."""
-        table = json.loads(Path(path).read_text())
+        """Load the tables from the original's `arena_definitions.json`; a bad file is named."""
+        keys = {"asset_to_label": str, "special_asset_to_readable_name": str, "label_to_idx": int}
+        try:
+            table = json.loads(Path(path).read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as error:
+            raise ValueError(f"{path}: not a JSON arena definitions file ({error})") from None
+        for key, value_type in keys.items():
+            entries = table.get(key) if isinstance(table, dict) else None
+            if not isinstance(entries, dict) or not all(isinstance(v, value_type) for v in entries.values()):
+                raise ValueError(f"{path}: arena definitions need {key!r}, an object of {value_type.__name__} "
+                                 "values (emma_datasets' arena_definitions.json)")
         return cls(
             asset_to_label=table["asset_to_label"],
             special_names=table["special_asset_to_readable_name"],
@@ -209,11 +216,10 @@ class ObjectNames:
 
 def decode_row(data: bytes | str) -> dict:
     """Decompress (xz) and JSON-decode one `data` cell until a dict remains."""
-    if isinstance(data, bytes) and data.startswith(XZ_MAGIC):
-        data = lzma.decompress(data)
-    value: Any = data.decode("utf-8") if isinstance(data, bytes) else data
-    while isinstance(value, str):
-        value = json.loads(value)
+    try:
+        value = decode_json_row(data)
+    except ValueError as error:
+        raise InvalidSimBotInstanceError(f"cannot decode the row's data ({error})") from None
     if not isinstance(value, dict):
         raise InvalidSimBotInstanceError(f"row decodes to {type(value).__name__}, not an object")
     return value
@@ -287,19 +293,20 @@ def parse_instance(raw: Mapping[str, Any], instance_id: str) -> SimBotInstance:
 
 
 def iter_instances(db_path: str | Path) -> Iterator[SimBotInstance]:
-    """Every instance of a SimBot instruction database, in `data_id` order."""
+    """Every instance of a SimBot instruction database, in `data_id` order.
+
+    A row that breaks the schema raises `InvalidSimBotInstanceError` naming it; a file that is
+    not such a database raises `DatabaseFileError` naming the file.
+    """
     db_path = Path(db_path)
-    if not db_path.is_file():
-        raise FileNotFoundError(f"SimBot database not found: {db_path}")
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as connection:
-        rows = connection.execute("SELECT data_id, example_id, data FROM dataset ORDER BY data_id").fetchall()
-    for data_id, example_id, data in rows:
+    for data_id, example_id, data in iter_rows(db_path, "SimBot database"):
         instance_id = f"{db_path.name}:{data_id}"
         try:
-            raw = decode_row(data)
-        except (ValueError, lzma.LZMAError) as err:
-            raise InvalidSimBotInstanceError(f"instance {instance_id} ({example_id}): {err}") from err
-        yield parse_instance(raw, instance_id)
+            yield parse_instance(decode_row(data), instance_id)
+        except InvalidSimBotInstanceError as err:
+            raise InvalidSimBotInstanceError(f"instance {instance_id} ({example_id}): {err}") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+            raise InvalidSimBotInstanceError(f"instance {instance_id} ({example_id}): malformed row ({err!r})") from None
 
 
 def read_instances(db_path: str | Path) -> list[SimBotInstance]:
