@@ -5,6 +5,7 @@ attention makes the later slots irrelevant) and re-implement HF 4.18's greedy an
 with Python lists, so they share no code with `emma_jax.evaluation.decoding`.
 """
 
+import dataclasses
 import json
 
 import jax
@@ -547,3 +548,28 @@ def test_golden_weights_prepared_decode_the_golden_tokens(golden_dir):
         got = decoding.generate(prepared_model, prepared, batch, cfg)
         np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
         np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=1e-5)
+
+
+@pytest.mark.parametrize("num_beams", [1, 3])
+def test_output_scores_are_each_tokens_log_prob_and_its_beam(tiny, logits_fn, num_beams):
+    """With output_scores, every generated token's score is the log-prob the model gives it after
+    the returned prefix (uncached forward), the scores sum to the sequence score (beam: before
+    the length normalisation), and beam indices mark exactly the generated positions."""
+    model, params, batch = tiny
+    cfg = decoding.DecodingConfig(max_length=LENGTH, num_beams=num_beams, output_scores=True)
+    out = decoding.generate(model, params, batch, cfg)
+    tokens, token_scores, beams = (np.asarray(x) for x in (out.tokens, out.token_scores, out.beam_indices))
+    plain = decoding.generate(model, params, batch, dataclasses.replace(cfg, output_scores=False))
+    np.testing.assert_array_equal(tokens, np.asarray(plain.tokens))
+    assert plain.token_scores is None and plain.beam_indices is None
+    logp = log_softmax(logits_fn(tokens))
+    for b, row in enumerate(tokens):
+        end = int(np.argmax(row[1:] == EOS)) + 1 if (row[1:] == EOS).any() else LENGTH - 1
+        generated = np.arange(LENGTH)
+        generated = (generated >= 1) & (generated <= end)
+        want = np.array([logp[b, t - 1, row[t]] if generated[t] else 0.0 for t in range(LENGTH)])
+        np.testing.assert_allclose(token_scores[b], want, atol=2e-5)
+        assert np.all((beams[b] >= 0) == generated) and beams[b].max() < num_beams
+        length = end if row[end] == EOS else end + 1  # HF's hypothesis length: the tokens before </s>
+        total = want.sum() / (length if num_beams > 1 else 1)
+        np.testing.assert_allclose(float(out.scores[b]), total, rtol=1e-5)

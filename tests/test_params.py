@@ -94,3 +94,12 @@ def test_the_loops_init_names_sizes_that_differ():
     with pytest.raises(ValueError, match=r"init checkpoint here is another architecture: d_model 16 \(init\) vs 8 \(this run\); "
                        r"decoder_layers 3 \(init\) vs 1 \(this run\); encoder_ffn_dim 32 \(init\) vs 8 \(this run\)$"):
         loop.with_init_params(setup, loop.initial_state(setup, 0), loop.InitParams(base, base_config, "here"), seed=0)
+
+
+def test_same_vocabulary_is_only_padded():
+    params, _ = tiny_params("base")
+    padded = model_params.pad_vocabulary(params, 10252, 128)
+    table = padded["word_embeddings"]["embedding"]
+    assert table.shape == (10368, 16) and padded["final_logits_bias"].shape == (10368,)
+    np.testing.assert_array_equal(table[:10252], params["word_embeddings"]["embedding"])
+    assert not table[10252:].any() and not padded["final_logits_bias"][10252:].any()

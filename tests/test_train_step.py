@@ -88,3 +88,14 @@ def test_gradient_accumulation_sums_exactly_with_dropout_and_a_filler_row(with_d
     np.testing.assert_allclose(float(t1.loss_sum), float(t2.loss_sum), rtol=1e-6)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6, rtol=0)
+
+
+def test_train_step_takes_a_batch_without_task_ids():
+    """The loss needs no task ids (every example counts): the step runs, and its loss is the
+    loss of the same batch with every example given a task."""
+    model, batch, optimizer, state = _setup(dropout=0.0, steps=2)
+    step = jax.jit(functools.partial(train_step, model=model, optimizer=optimizer))
+    _, with_tasks = step(state, dict(batch, task_id=np.zeros_like(batch["task_id"])))
+    _, without = step(state, {k: v for k, v in batch.items() if k != "task_id"})
+    np.testing.assert_allclose(float(without["loss"]), float(with_tasks["loss"]), rtol=1e-6)
+    assert float(without["examples"]) == batch["labels"].shape[0]

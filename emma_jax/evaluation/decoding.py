@@ -16,7 +16,10 @@ an optional per-step allowed-token mask (row k constrains the k-th generated tok
 the first tokens, e.g. to the contextual-routing `<act>|<search>` × match-token pairs. Beam
 search scores a finished hypothesis as `sum_logprob / length ** length_penalty`, the length
 counting the start token and the prefix but not `</s>`, and stops a row as HF 4.18 does
-(`early_stopping=False`).
+(`early_stopping=False`). With a `DisjunctiveConstraint` (HF's `force_words_ids=[phrases]`, the
+CR policy's) beam search is HF 4.18's constrained beam search, its quirks included.
+`DecodingConfig.output_scores` also returns each generated token's log-prob and the beam it was
+chosen on.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class DecodingConfig:
     eos_token_id: int = vocabulary.EOS_ID
     pad_token_id: int = vocabulary.PAD_ID
     decoder_start_token_id: int = vocabulary.EOS_ID
+    output_scores: bool = False  # also return each token's log-prob and the beam it was chosen on
 
     def __post_init__(self):
         if self.max_length < 2:
@@ -67,8 +71,13 @@ class DecodingConfig:
 
 
 class DecodeOutput(NamedTuple):
+    """`token_scores` and `beam_indices` only with `DecodingConfig.output_scores` (HF's
+    `output_scores` / `beam_indices`, per returned token rather than per vocabulary entry)."""
+
     tokens: jax.Array  # (B, max_length) int32: prefix, generated tokens, </s>, pads
     scores: jax.Array  # (B,) float32: greedy sum of log-probs; beam: the length-normalised score
+    token_scores: jax.Array | None = None  # (B, max_length): each generated token's processed log-prob, 0 elsewhere
+    beam_indices: jax.Array | None = None  # (B, max_length): the beam (0..K-1) it was chosen on, -1 elsewhere
 
 
 # --- constraints ------------------------------------------------------------------------
@@ -232,6 +241,7 @@ class _GreedyState(NamedTuple):
     scores: jax.Array  # (B,)
     logits: jax.Array  # (B, V): logits of the token at `length`
     cache: Any
+    trace: jax.Array  # (B, L) each token's log-prob with output_scores, else (B, 0)
 
 
 def _first_argmax(x: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -257,7 +267,11 @@ def _greedy_choose(state: _GreedyState, process, cfg: DecodingConfig) -> _Greedy
     token = jnp.where(state.finished, cfg.pad_token_id, best)
     gained = jnp.where(state.finished, 0.0, -jnp.log(jnp.sum(jnp.exp(logits - top[:, None]), axis=-1)))
     tokens = jax.lax.dynamic_update_slice(state.tokens, token[:, None], (0, state.length))
+    trace = state.trace
+    if cfg.output_scores:
+        trace = jax.lax.dynamic_update_slice(trace, gained[:, None], (0, state.length))
     return state._replace(
+        trace=trace,
         length=state.length + 1,
         tokens=tokens,
         finished=state.finished | (token == cfg.eos_token_id),
@@ -269,8 +283,9 @@ def _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, pre
     batch, prefix_length = prefix.shape
     logits, cache = _decode_step(model, params, None, prefix, encoder_states, encoder_mask, cross_mask, config.max_length)
     tokens = jnp.full((batch, config.max_length), config.pad_token_id, jnp.int32).at[:, :prefix_length].set(prefix)
+    trace = jnp.zeros((batch, config.max_length if config.output_scores else 0), jnp.float32)
     state = _GreedyState(
-        jnp.asarray(prefix_length, jnp.int32), tokens, jnp.zeros(batch, bool), jnp.zeros(batch, jnp.float32), logits, cache
+        jnp.asarray(prefix_length, jnp.int32), tokens, jnp.zeros(batch, bool), jnp.zeros(batch, jnp.float32), logits, cache, trace
     )
     state = _greedy_choose(state, process, config)
 
@@ -283,7 +298,18 @@ def _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, pre
         return _greedy_choose(s._replace(logits=logits, cache=cache), process, config)
 
     state = jax.lax.while_loop(cond, body, state)
-    return DecodeOutput(state.tokens, state.scores)
+    if not config.output_scores:
+        return DecodeOutput(state.tokens, state.scores)
+    generated = _generated_positions(state.tokens, prefix_length, config.eos_token_id)
+    return DecodeOutput(state.tokens, state.scores, state.trace, jnp.where(generated, 0, -1))
+
+
+def _generated_positions(tokens: jax.Array, prefix_length: int, eos_token_id: int) -> jax.Array:
+    """(B, L) bool: the positions a decoding generated, its first `</s>` after the prefix included."""
+    positions = jnp.arange(tokens.shape[-1])
+    is_end = (tokens == eos_token_id) & (positions >= prefix_length)
+    end = jnp.min(jnp.where(is_end, positions, tokens.shape[-1] - 1), axis=-1, keepdims=True)
+    return (positions >= prefix_length) & (positions <= end)
 
 
 _CANDIDATE_CHUNK = 16
@@ -323,17 +349,34 @@ class _BeamState(NamedTuple):
     logits: jax.Array  # (B*K, V): logits of the token at `length`
     cache: Any
     constraint_state: jax.Array  # (B, K) each running beam's `DisjunctiveConstraint` state (0 unconstrained)
+    trace: tuple[jax.Array, jax.Array]  # (B, K, L) each token's log-prob and source beam (L = 0 without output_scores)
+    hyp_trace: tuple[jax.Array, jax.Array]  # the same for the hypotheses
 
 
-def _keep_best_hypotheses(state: _BeamState, tokens, scores, added):
-    """Merge candidate hypotheses (B, C, L)/(B, C) into the K best (HF BeamHypotheses.add)."""
+def _take_beams(x: jax.Array, index: jax.Array) -> jax.Array:
+    """Rows `index` (B, C) of x (B, K, ...) along its beam axis."""
+    return jnp.take_along_axis(x, index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)
+
+
+def _write_step(trace, logprob: jax.Array, source: jax.Array, length: jax.Array):
+    """A beam trace with (log-prob, source beam) (B, C) written at position `length` (no-op when empty)."""
+    scores, beams = trace
+    if scores.shape[-1] == 0:
+        return trace
+    write = lambda x, v: jax.lax.dynamic_update_slice(x, v[:, :, None].astype(x.dtype), (0, 0, length))  # noqa: E731
+    return write(scores, logprob), write(beams, source)
+
+
+def _keep_best_hypotheses(state: _BeamState, candidates, scores, added):
+    """Merge candidate hypotheses ((tokens (B, C, L), trace), scores (B, C)) into the K best
+    (HF BeamHypotheses.add): returns ((tokens, trace), scores, count)."""
     beams = state.hyp_scores.shape[1]
     all_scores = jnp.concatenate([state.hyp_scores, jnp.where(added, scores, _NEG_INF)], axis=1)
-    all_tokens = jnp.concatenate([state.hyp_tokens, tokens], axis=1)
     best_scores, best = jax.lax.top_k(all_scores, beams)
-    best_tokens = jnp.take_along_axis(all_tokens, best[:, :, None], axis=1)
+    kept = jax.tree.map(lambda old, new: _take_beams(jnp.concatenate([old, new], axis=1), best),
+                        (state.hyp_tokens, state.hyp_trace), candidates)  # fmt: skip
     count = jnp.minimum(state.hyp_count + added.sum(axis=1), beams)
-    return best_tokens, best_scores, count
+    return kept, best_scores, count
 
 
 def _beam_choose(state: _BeamState, process, config: DecodingConfig, constraint: DisjunctiveConstraint | None):
@@ -356,7 +399,12 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig, constraint:
         added &= jnp.take_along_axis(state.constraint_state, source, axis=1) == constraint.complete
     finished = jnp.take_along_axis(state.tokens, source[:, :, None], axis=1)
     finished = jnp.where(jnp.arange(max_length) == length, config.eos_token_id, finished)
-    hyp_tokens, hyp_scores, hyp_count = _keep_best_hypotheses(state, finished, top_scores / normaliser, added)
+    flat_logprobs = logprobs.reshape(batch, beams * vocab)
+    finished_trace = _write_step(jax.tree.map(lambda x: _take_beams(x, source), state.trace),
+                                 jnp.take_along_axis(flat_logprobs, top, axis=1), source, length)  # fmt: skip
+    (hyp_tokens, hyp_trace), hyp_scores, hyp_count = _keep_best_hypotheses(
+        state, (finished, finished_trace), top_scores / normaliser, added
+    )
 
     # Running beams: the first K candidates that are not </s>, in rank order.
     choice = jnp.argsort(jnp.where(is_eos, rank + 2 * beams, rank), axis=1)[:, :beams]
@@ -375,6 +423,8 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig, constraint:
     next_token = jnp.where(done, config.pad_token_id, next_token)
     tokens = jnp.take_along_axis(state.tokens, next_source[:, :, None], axis=1)
     tokens = jax.lax.dynamic_update_slice(tokens, next_token[:, :, None], (0, 0, length))
+    chosen_logprob = jnp.take_along_axis(flat_logprobs, next_source * vocab + next_token, axis=1)
+    trace = _write_step(jax.tree.map(lambda x: _take_beams(x, next_source), state.trace), chosen_logprob, next_source, length)
 
     # A row is done when its K hypotheses all beat the best score still reachable now.
     best_now = top_scores[:, 0] / normaliser
@@ -388,6 +438,8 @@ def _beam_choose(state: _BeamState, process, config: DecodingConfig, constraint:
         hyp_count=hyp_count,
         done=state.done | ((hyp_count >= beams) & (worst_kept >= best_now)),
         constraint_state=constraint_state,
+        trace=trace,
+        hyp_trace=hyp_trace,
     )
     return new_state, next_source
 
@@ -462,6 +514,8 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
         logits=logits,
         cache=cache,
         constraint_state=constraint_state,
+        trace=_empty_trace(batch, beams, config.max_length if config.output_scores else 0),
+        hyp_trace=_empty_trace(batch, beams, config.max_length if config.output_scores else 0),
     )
     row_offsets = (jnp.arange(batch) * beams)[:, None]
 
@@ -486,8 +540,16 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     if constraint is not None:
         met = state.constraint_state == constraint.complete
         open_beams &= met | ~jnp.any(met, axis=1, keepdims=True)
-    hyp_tokens, hyp_scores, _ = _keep_best_hypotheses(state, state.tokens, final_scores, open_beams)
-    return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
+    (hyp_tokens, (logprobs, sources)), hyp_scores, _ = _keep_best_hypotheses(
+        state, (state.tokens, state.trace), final_scores, open_beams
+    )
+    if not config.output_scores:
+        return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0])
+    return DecodeOutput(hyp_tokens[:, 0], hyp_scores[:, 0], logprobs[:, 0], sources[:, 0])
+
+
+def _empty_trace(batch: int, beams: int, length: int) -> tuple[jax.Array, jax.Array]:
+    return jnp.zeros((batch, beams, length), jnp.float32), jnp.full((batch, beams, length), -1, jnp.int32)
 
 
 def _matrices_in_compute_dtype(params: Any, dtype: Any) -> Any:

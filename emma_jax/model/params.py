@@ -197,6 +197,17 @@ def new_token_rows(count: int, width: int, init_std: float, seed: int) -> np.nda
     return np.random.default_rng(seed).standard_normal((count, width)) * init_std
 
 
+def pad_vocabulary(params: Mapping[str, Any], vocab_size: int, vocab_pad_multiple: int) -> dict[str, Any]:
+    """Params of `vocab_size` rows with zero rows up to the multiple (the padding the model adds)."""
+    rows = padded_vocab_size(vocab_size, vocab_pad_multiple)
+    sources: list[int | None] = list(range(vocab_size))
+    out = dict(params)
+    table = np.asarray(params["word_embeddings"]["embedding"])
+    out["word_embeddings"] = {"embedding": take_rows(table, sources, table[:0], rows)}
+    out[FINAL_LOGITS_BIAS] = take_rows(np.asarray(params[FINAL_LOGITS_BIAS]), sources, np.zeros(0), rows)
+    return out
+
+
 def resize_vocabulary(
     params: Mapping[str, Any],
     config: EmmaConfig,

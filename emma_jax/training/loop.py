@@ -230,10 +230,12 @@ def with_init_params(setup: Setup, state: TrainState, init: InitParams, seed: in
     differences = architecture_differences(setup.model_config, init.config)
     if differences:
         raise ValueError(f"init checkpoint {init.source} is another architecture: " + "; ".join(differences))
-    target = vocabulary.variant_for_size(setup.model_config.vocab_size)
-    params, _ = model_params.resize_vocabulary(
-        init.params, init.config, target, seed=seed, vocab_pad_multiple=setup.model.vocab_pad_multiple
-    )
+    vocab_size, multiple = setup.model_config.vocab_size, setup.model.vocab_pad_multiple
+    if init.config.vocab_size == vocab_size:
+        params = model_params.pad_vocabulary(init.params, vocab_size, multiple)
+    else:
+        target = vocabulary.variant_for_size(vocab_size)
+        params, _ = model_params.resize_vocabulary(init.params, init.config, target, seed=seed, vocab_pad_multiple=multiple)
     if setup.model.scan_layers:
         params = model_params.stack_layers(params)
     model_params.check_params(params, setup.model)
