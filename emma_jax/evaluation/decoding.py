@@ -181,8 +181,10 @@ def disjunctive_constraint(phrases: Sequence[Sequence[int]], vocab_size: int) ->
     return DisjunctiveConstraint(jnp.asarray(transitions), jnp.asarray(table), jnp.asarray(depth), complete)
 
 
+@functools.lru_cache(maxsize=8)
 def contextual_routing_constraint(vocab_size: int, variant: str = "cr", token_id: Callable[[str], int] | None = None):
-    """The CR policy's `force_words_ids`: one of `<act>|<search>` followed by a match token."""
+    """The CR policy's `force_words_ids`: one of `<act>|<search>` followed by a match token (built
+    once per vocabulary; the agent asks for it every turn)."""
     token_id = token_id or vocabulary.variant(variant).token_id
     phrases = [[token_id(kind), token_id(match)] for kind in ("<act>", "<search>") for match in vocabulary.CR_TOKENS[2:]]
     return disjunctive_constraint(phrases, vocab_size)
