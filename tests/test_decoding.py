@@ -105,22 +105,32 @@ def reference_greedy(logits_fn, prefix, max_length, **constraints):
     return tokens
 
 
+def initial_beam_scores(batch, beams):
+    """HF's start: beam 0 of each row at 0, the others at -1e9, flattened (B*K,)."""
+    scores = np.zeros((batch, beams), np.float32)
+    scores[:, 1:] = -1e9
+    return scores.reshape(-1)
+
+
+def add_hypothesis(hyps, beams, tokens, total, length_penalty=1.0):
+    """HF 4.18 `BeamHypotheses.add` on a list of (score, tokens): keep the `beams` best."""
+    score = total / len(tokens) ** length_penalty
+    if len(hyps) < beams or score > min(s for s, _ in hyps):
+        hyps.append((score, list(tokens)))
+        if len(hyps) > beams:
+            hyps.remove(min(hyps, key=lambda h: h[0]))
+
+
 def reference_beam(logits_fn, prefix, max_length, beams, length_penalty=1.0, **constraints):
     """HF 4.18 BeamSearchScorer, literally: lists of hypotheses, candidates visited in rank order."""
     batch, p = prefix.shape
     ids = np.repeat(prefix, beams, axis=0)
-    beam_scores = np.zeros((batch, beams), np.float32)
-    beam_scores[:, 1:] = -1e9
-    beam_scores = beam_scores.reshape(-1)
+    beam_scores = initial_beam_scores(batch, beams)
     hyps = [[] for _ in range(batch)]
     done = [False] * batch
 
     def add(b, tokens, total):
-        score = total / len(tokens) ** length_penalty
-        if len(hyps[b]) < beams or score > min(s for s, _ in hyps[b]):
-            hyps[b].append((score, tokens))
-            if len(hyps[b]) > beams:
-                hyps[b].remove(min(hyps[b], key=lambda h: h[0]))
+        add_hypothesis(hyps[b], beams, tokens, total, length_penalty)
 
     cur = p
     while True:
@@ -199,18 +209,12 @@ def reference_constrained_beam(logits_fn, prefix, max_length, beams, phrases, **
     batch, p = prefix.shape
     seqlen = max(map(len, phrases))
     ids = [list(row) for row in np.repeat(prefix, beams, axis=0)]
-    beam_scores = np.zeros((batch, beams), np.float32)
-    beam_scores[:, 1:] = -1e9
-    beam_scores = beam_scores.reshape(-1)
+    beam_scores = initial_beam_scores(batch, beams)
     hyps = [[] for _ in range(batch)]
     done = [False] * batch
 
     def add(b, tokens, total):
-        score = total / len(tokens)
-        if len(hyps[b]) < beams or score > min(s for s, _ in hyps[b]):
-            hyps[b].append((score, list(tokens)))
-            if len(hyps[b]) > beams:
-                hyps[b].remove(min(hyps[b], key=lambda h: h[0]))
+        add_hypothesis(hyps[b], beams, tokens, total)
 
     def bank(sequence):
         completed, current = constraint_progress(phrases, sequence)
