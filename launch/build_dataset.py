@@ -14,6 +14,7 @@ import functools
 
 from absl import app, flags
 
+from emma_jax import cli, files
 from emma_jax.data import sources, synthetic, tfds_builder
 
 _DATA_DIR = flags.DEFINE_string("data_dir", None, "Where the TFDS dataset is written.")
@@ -52,7 +53,8 @@ def main(argv) -> None:
         inputs = {"train": _TRAIN.value, **({"validation": _VALIDATION.value} if _VALIDATION.value else {})}
         reports = {split: sources.SkipReport() for split in inputs}
         split_sources = {split: _reader(path, policy, reports[split]) for split, path in inputs.items()}
-    builder = tfds_builder.build(_DATA_DIR.value, split_sources, num_shards=_NUM_SHARDS.value)
+    with files.new_entries_removed_on_failure(files.as_path(_DATA_DIR.value)):  # no half-built dataset left
+        builder = tfds_builder.build(_DATA_DIR.value, split_sources, num_shards=_NUM_SHARDS.value)
     for split, index in builder.info.metadata.items():
         skipped = dict(reports[split].counts) if split in reports else {}
         print(f"{split}: {len(index.num_frames)} instances, examples per task {index.task_sizes}, skipped {skipped}")
@@ -60,4 +62,4 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -18,8 +18,9 @@ from __future__ import annotations
 import sys
 import time
 
-from absl import app, flags, logging
+from absl import flags
 
+from emma_jax import cli, files
 from emma_jax.convert import original
 from emma_jax.convert.torch_formats import POLICIES
 from emma_jax.model.params import resize_vocabulary
@@ -51,8 +52,7 @@ def _progress(line: str) -> None:
 
 def main(argv) -> None:
     del argv
-    if not flags.FLAGS["verbosity"].present:
-        logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
+    cli.quiet_libraries()
     start = time.perf_counter()
     if _DIRECTION.value == "to_original":
         variables, config = original.load_ours(_INPUT.value, _STEP.value)
@@ -62,9 +62,10 @@ def main(argv) -> None:
             seed=_SEED.value, progress=_progress,
         )  # fmt: skip
     else:
-        variables, config, _ = original.import_original(
-            _INPUT.value, _CONFIG.value, allow_unsafe_pickle=_UNSAFE.value, progress=_progress
-        )
+        with files.local_copy(_INPUT.value) as local:  # torch and safetensors read local files
+            variables, config, _ = original.import_original(
+                local, _CONFIG.value, allow_unsafe_pickle=_UNSAFE.value, progress=_progress
+            )
         if _RESIZE.value is not None:
             params, config = resize_vocabulary(variables["params"], config, _RESIZE.value, seed=_SEED.value)
             variables = {"params": params}
@@ -73,4 +74,4 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -17,12 +17,11 @@ each per mission type; beams default to `downstream.num_beams`, the decoder leng
 from __future__ import annotations
 
 import logging
-import os
 
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
-from emma_jax import host_memory
+from emma_jax import cli, files, host_memory
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (configs/*.py).", lock_config=True)
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "A run's workdir or its checkpoints/ directory.")
@@ -38,23 +37,23 @@ _SAMPLES = flags.DEFINE_integer("samples_per_task", 5, "Predictions per task wri
 flags.mark_flags_as_required(["config", "checkpoint"])
 
 
-def checkpoint_paths(path: str) -> tuple[str, str]:
-    """(checkpoints directory, run workdir) of a `--checkpoint` argument."""
-    path = os.path.abspath(path)
-    if os.path.isdir(os.path.join(path, "checkpoints")):
-        return os.path.join(path, "checkpoints"), path
-    return path, os.path.dirname(path)
+def checkpoint_paths(path: str):
+    """(checkpoints directory, run workdir) of a `--checkpoint` argument, as epath.Paths."""
+    path = files.as_path(path)
+    if (path / "checkpoints").is_dir():
+        return path / "checkpoints", path
+    return path, path.parent
 
 
 def main(argv) -> None:
     del argv
-    logging.getLogger().setLevel(logging.INFO)
+    cli.quiet_libraries()
+    logging.getLogger("emma_jax").setLevel(logging.INFO)
     import dataclasses
 
     import jax.numpy as jnp
 
     from emma_jax import vocabulary
-    from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import evaluate
     from emma_jax.model import Emma, check_params
     from emma_jax.training import checkpoints
@@ -63,8 +62,7 @@ def main(argv) -> None:
 
     config = _CONFIG.value
     checkpoint_dir, run_dir = checkpoint_paths(_CHECKPOINT.value)
-    params, _ = checkpoints.load_params(checkpoint_dir, step=_STEP.value)
-    step = _STEP.value if _STEP.value is not None else _latest_step(checkpoints, checkpoint_dir)
+    params, _, step = checkpoints.load_checkpoint(checkpoint_dir, step=_STEP.value)
     model_cfg = model_config(config)
     # Evaluation parameters come back unscanned with exactly vocab_size rows (load_params).
     model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
@@ -75,15 +73,13 @@ def main(argv) -> None:
     else:
         decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
         batches = _validation_batches(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
-        tokenizer_path = _tokenizer_path(config, run_dir)
-        decode_text = evaluate.ids_to_text
-        if tokenizer_path:
-            decode_text = _text_decoder(load_tokenizer(tokenizer_path, variant=vocabulary.variant_for_size(model_cfg.vocab_size)))
+        tokenizer = _tokenizer(config, run_dir, vocabulary.variant_for_size(model_cfg.vocab_size))
+        decode_text = _text_decoder(tokenizer) if tokenizer is not None else evaluate.ids_to_text
         report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
                                    decode_text=decode_text, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
-    logging.info("evaluated %d examples of %r at step %d with %s; wrote %s", report.num_examples, _SPLIT.value,
-                 step, dataclasses.asdict(decoding_config), paths)
+    logging.getLogger("emma_jax.eval").info("evaluated %d examples of %r at step %d with %s; wrote %s",
+                                            report.num_examples, _SPLIT.value, step, dataclasses.asdict(decoding_config), paths)
 
 
 def _decoding_config(default_max_length: int, default_beams: int):
@@ -105,7 +101,7 @@ def _text_decoder(tokenizer):
     return lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
 
 
-def _downstream_report(config, model, params, run_dir: str, step: int):
+def _downstream_report(config, model, params, run_dir, step: int):
     """CR / AE / VG scores on the run's validation instructions: CR with its forced first tokens,
     AE prompted with the gold past actions (emma_jax.evaluation.downstream)."""
     from emma_jax.evaluation import decoding
@@ -137,7 +133,7 @@ def _batch_shape(config):
     return BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
 
 
-def _validation_batches(config, model_cfg, run_dir: str) -> list:
+def _validation_batches(config, model_cfg, run_dir) -> list:
     """The run's validation batches, as the training loop makes them (each example once)."""
     from emma_jax.data.batch import synthetic_examples
     from emma_jax.evaluation import evaluate
@@ -155,20 +151,19 @@ def _validation_batches(config, model_cfg, run_dir: str) -> list:
     return evaluate.batches_from_examples(examples, _batch_shape(config))
 
 
-def _tokenizer_path(config, run_dir: str) -> str | None:
-    """--tokenizer, else the run's: data.tokenizer or the one a generated run trained."""
-    generated = os.path.join(run_dir, "tokenizer", "sentencepiece.model")
-    return _TOKENIZER.value or config.data.tokenizer or (generated if os.path.exists(generated) else None)
+def _tokenizer(config, run_dir, variant: str):
+    """--tokenizer, else the run's: data.tokenizer or the one a generated run trained (None: no tokenizer)."""
+    from emma_jax.data.tokenizer import load_tokenizer
+    from emma_jax.training.pretraining_data import workdir_tokenizer
 
-
-def _latest_step(checkpoints, checkpoint_dir: str) -> int:
-    checkpointer = checkpoints.Checkpointer(checkpoint_dir, asynchronous=False)
-    try:
-        return checkpointer.complete_steps()[-1]
-    finally:
-        checkpointer.close()
+    path = _TOKENIZER.value or config.data.tokenizer
+    if path:
+        return load_tokenizer(path, variant=variant)
+    if (run_dir / "tokenizer" / "sentencepiece.model").exists():
+        return workdir_tokenizer(lambda: [], run_dir, variant)  # copies a remote run's model here
+    return None
 
 
 if __name__ == "__main__":
     host_memory.restart_with_huge_pages()
-    app.run(main)
+    cli.run(main)

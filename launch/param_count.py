@@ -4,7 +4,9 @@
     python launch/param_count.py --configs=path/to/config.json
 """
 
-from absl import app, flags
+from absl import flags
+
+from emma_jax import cli
 
 from emma_jax.configs import PRESETS, EmmaConfig
 from emma_jax.model.summary import parameter_count
@@ -21,4 +23,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -12,11 +12,10 @@ from __future__ import annotations
 import functools
 import logging
 
-from absl import app, flags
-from absl import logging as absl_logging
+from absl import flags
 from ml_collections import config_flags
 
-from emma_jax import host_memory
+from emma_jax import cli, host_memory
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Run config file (configs/*.py).", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and TensorBoard events.")
@@ -38,6 +37,11 @@ _COORDINATOR = flags.DEFINE_string("coordinator_address", None, "host:port of pr
 _NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes of a multi-host run.")
 _PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index in a multi-host run.")
 _CPU_COLLECTIVES = flags.DEFINE_string("cpu_collectives", None, "CPU collectives across processes (e.g. gloo).")
+_ALLOW_CHANGE = flags.DEFINE_list(
+    "allow_config_change", [],
+    "Config keys (or prefixes, e.g. model) a resumed run may change from its checkpoint's config beyond the "
+    "safe ones (parallel.*, data.num_workers, train.num_steps and the log/eval/checkpoint intervals).",
+)
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -51,7 +55,7 @@ def main(argv) -> None:
         jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     elif _DISTRIBUTED.value:
         jax.distributed.initialize()
-    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax and jax are chatty at INFO
+    cli.quiet_libraries()
     logging.getLogger("emma_jax").setLevel(logging.INFO if jax.process_index() == 0 else logging.WARNING)
 
     from emma_jax.convert import load_init_checkpoint
@@ -60,9 +64,10 @@ def main(argv) -> None:
     config = _CONFIG.value
     path = _INIT.value or config.downstream.init_checkpoint
     load_init = functools.partial(load_init_checkpoint, path, _INIT_CONFIG.value, allow_unsafe_pickle=_UNSAFE.value)
-    loop.train(config, _WORKDIR.value, load_init=load_init if path else None)
+    loop.train(config, _WORKDIR.value, load_init=load_init if path else None,
+               allow_config_change=tuple(_ALLOW_CHANGE.value))
 
 
 if __name__ == "__main__":
     host_memory.restart_with_huge_pages()
-    app.run(main)
+    cli.run(main)

@@ -6,7 +6,9 @@ writes /tmp/emma_sp.model, whose ids 0..356 are EMMA's special tokens; load it w
 `emma_jax.data.tokenizer.load_tokenizer("/tmp/emma_sp.model", variant=...)`.
 """
 
-from absl import app, flags
+from absl import flags
+
+from emma_jax import cli
 
 from emma_jax import vocabulary
 from emma_jax.data import tokenizer
@@ -37,4 +39,4 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -1,10 +1,19 @@
 """Test setup: 8 fake CPU devices (set before jax is imported) and the shared reference data."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One persistent compilation cache for the session, shared with the launcher subprocesses (they
+# inherit the environment): the same programs compile again and again across tests, and a tiny
+# model's launch spends most of its time compiling (measured: 63 s cold, 29 s warm).
+_OWN_XLA_CACHE = None if "JAX_COMPILATION_CACHE_DIR" in os.environ else tempfile.mkdtemp(prefix="emma_jax_tests_xla_cache_")
+if _OWN_XLA_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_XLA_CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import pytest  # noqa: E402
 
@@ -12,6 +21,11 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = Path(os.environ.get("EMMA_SHARED_DIR", REPO_ROOT.parent / "shared"))
 GOLDEN_DIR = SHARED_DIR / "golden"
 FIXTURES_DIR = SHARED_DIR / "fixtures" / "emma-policy"
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_XLA_CACHE:
+        shutil.rmtree(_OWN_XLA_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

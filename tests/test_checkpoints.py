@@ -2,6 +2,8 @@
 
 import logging
 import os
+import re
+import shutil
 
 import jax
 import numpy as np
@@ -79,20 +81,57 @@ def test_restore_onto_fewer_devices_and_into_pmap(saved):
     _assert_trees_equal(_host(loop.host_state(pmapped, replicated)), state)
 
 
-def test_half_written_and_unreadable_steps_are_skipped_with_a_warning(saved, tmp_path, caplog):
-    directory, state, setup = saved
+def _broken_copy(directory, tmp_path):
+    """A copy of the saved steps 3 and 4 where step 4 lost its array data and a save of step 6 never finished."""
     copy = tmp_path / "ckpt"
-    os.system(f"cp -r {directory} {copy}")
-    (copy / "6.orbax-checkpoint-tmp-1234").mkdir()  # a save killed before it was finalised
-    for name in os.listdir(copy / "4" / "params"):  # step 4 lost its array data
+    shutil.copytree(directory, copy)
+    (copy / "6.orbax-checkpoint-tmp-1234").mkdir()
+    for name in os.listdir(copy / "4" / "params"):
         if name.startswith("ocdbt") or name == "d":
-            os.system(f"rm -rf {copy / '4' / 'params' / name}")
+            shutil.rmtree(copy / "4" / "params" / name)
+    return copy
+
+
+def test_readers_skip_an_unreadable_step_and_leave_the_folder_as_it_is(saved, tmp_path, caplog):
+    directory, state, setup = saved
+    copy = _broken_copy(directory, tmp_path)
+    before = sorted(os.listdir(copy))
     with caplog.at_level(logging.WARNING):
         restored = checkpoints.Checkpointer(copy).restore(setup.abstract_state)
-    assert restored.step == 3
-    messages = " ".join(r.getMessage() for r in caplog.records)
-    assert "6.orbax-checkpoint-tmp-1234 is a half-written save" in messages
-    assert "step 4" in messages and "unreadable" in messages
+        loaded = checkpoints.load_checkpoint(copy)
+    assert restored.step == 3 and loaded.step == 3
+    assert sorted(os.listdir(copy)) == before
+    assert "step 4" in caplog.text and "unreadable" in caplog.text
+    with pytest.raises(checkpoints.UnreadableCheckpointError, match=r"step 4 .* is unreadable .*other steps there: \[3\]"):
+        checkpoints.load_checkpoint(copy, step=4)
+
+
+def test_training_sets_aside_an_unreadable_step_and_an_unfinished_save(saved, tmp_path, caplog):
+    directory, state, setup = saved
+    copy = _broken_copy(directory, tmp_path)
+    checkpointer = checkpoints.Checkpointer(copy)
+    with caplog.at_level(logging.WARNING):
+        restored = checkpointer.restore(setup.abstract_state, set_aside_unreadable=True)
+        checkpointer.set_aside_unfinished()
+    assert restored.step == 3 and checkpointer.complete_steps() == [3]
+    names = sorted(os.listdir(copy))
+    assert [n for n in names if n.isdigit()] == ["3"]
+    assert any(re.fullmatch(r"4\.unreadable-\d{8}T\d{6}Z", n) for n in names), names
+    assert any(re.fullmatch(r"6\.orbax-checkpoint-tmp-1234\.unfinished-\d{8}T\d{6}Z", n) for n in names), names
+    assert "set aside as 4.unreadable-" in caplog.text and "step 6" in caplog.text
+    checkpointer.save(jax.tree.map(np.asarray, restored.state).replace(step=np.asarray(4)), {"next_batch": 0}, {"run": {}})
+    checkpointer.close()  # step 4 can be saved again: the unreadable folder is out of the way
+    assert checkpoints.Checkpointer(copy).complete_steps() == [3, 4]
+
+
+def test_a_step_of_another_model_is_an_error_not_a_corrupt_step(saved, tmp_path):
+    directory, state, _ = saved
+    other = _config()  # one more encoder layer
+    other.model.overrides = {**other.model.overrides, "encoder_layers": 2, "attention_window": [128, 128]}
+    wider = loop.build(other)
+    with pytest.raises(checkpoints.CheckpointShapeError, match=r"step 4 .* another model's parameters \(encoder/layers/.*saved \(1,"):
+        checkpoints.Checkpointer(directory).restore(wider.abstract_state, set_aside_unreadable=True)
+    assert sorted(os.listdir(directory)) == ["3", "4"]
 
 
 def test_load_params_strips_vocabulary_padding_and_unstacks_layers(saved):

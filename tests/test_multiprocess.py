@@ -3,10 +3,13 @@ and agrees with a one-process run on 4 devices."""
 
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import jax
@@ -45,9 +48,9 @@ def _env(devices: int) -> dict:
     return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
 
 
-def _two_processes(config: Path, workdir: Path, *overrides: str) -> list[tuple[str, str]]:
+def _start_two_processes(config: Path, workdir: Path, *overrides: str) -> list[subprocess.Popen]:
     port = _free_port()
-    procs = [
+    return [
         subprocess.Popen(
             [sys.executable, "launch/pretrain.py", f"--config={config}", f"--workdir={workdir}", *overrides,
              f"--coordinator_address=127.0.0.1:{port}", "--num_processes=2", f"--process_id={i}", "--cpu_collectives=gloo"],
@@ -55,6 +58,10 @@ def _two_processes(config: Path, workdir: Path, *overrides: str) -> list[tuple[s
         )
         for i in range(2)
     ]
+
+
+def _two_processes(config: Path, workdir: Path, *overrides: str) -> list[tuple[str, str]]:
+    procs = _start_two_processes(config, workdir, *overrides)
     outputs = [p.communicate(timeout=400) for p in procs]
     for p, (_, err) in zip(procs, outputs):
         assert p.returncode == 0, err[-3000:]
@@ -80,8 +87,8 @@ def test_two_processes_train_checkpoint_resume_and_match_one_process(tmp_path):
     assert checkpoints.Checkpointer(two / "checkpoints").complete_steps() == [STEPS // 2]
     (_, err0), _ = _two_processes(config, two)
     assert f"resumed from step {STEPS // 2}" in err0
-    step_one = [line for line in (two / "metrics.jsonl").read_text().splitlines() if line.startswith('{"step": 1,')]
-    assert len(step_one) == 2  # the per-step loss and the log line, from process 0 only
+    steps = [json.loads(line)["step"] for line in (two / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, STEPS + 1))  # one line per step, from process 0 only, none twice after the resume
 
     np.testing.assert_allclose(list(_losses(two).values()), list(_losses(one).values()), atol=1e-6, rtol=0)
     assert sorted(_losses(two)) == list(range(1, STEPS + 1))
@@ -90,3 +97,35 @@ def test_two_processes_train_checkpoint_resume_and_match_one_process(tmp_path):
     params_one, _ = checkpoints.load_params(one / "checkpoints")
     for a, b in zip(jax.tree.leaves(params_two), jax.tree.leaves(params_one)):
         np.testing.assert_allclose(a, b, atol=1e-6, rtol=0)
+
+
+@pytest.mark.slow
+def test_sigterm_to_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path):
+    config = tmp_path / "run.py"
+    config.write_text(CONFIG)
+    workdir = tmp_path / "two"
+    long_run = ("--config.train.num_steps=100000", "--config.train.checkpoint_every=100000", "--config.train.eval_every=0")
+    procs = _start_two_processes(config, workdir, *long_run)
+    metrics = workdir / "metrics.jsonl"
+    deadline = time.monotonic() + 300
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3):
+        assert time.monotonic() < deadline and all(p.poll() is None for p in procs), "the run did not start"
+        time.sleep(0.1)
+    procs[1].send_signal(signal.SIGTERM)  # a preemption notice to one host only
+    outputs = [p.communicate(timeout=300) for p in procs]
+    stops = []
+    for p, (_, err) in zip(procs, outputs):
+        assert p.returncode == 0, err[-3000:]
+        stops += [int(m) for m in re.findall(r"stopped by SIGTERM at step (\d+) of 100000", err)]
+    assert len(stops) == 2 and stops[0] == stops[1], stops  # both processes name the same step
+    stop = stops[0]
+    assert checkpoints.Checkpointer(workdir / "checkpoints").complete_steps() == [stop]
+
+    _two_processes(config, workdir, f"--config.train.num_steps={stop + 2}", *long_run[1:])
+    one = tmp_path / "one"
+    single = subprocess.run([sys.executable, "launch/pretrain.py", f"--config={config}", f"--workdir={one}",
+                             f"--config.train.num_steps={stop + 2}", *long_run[1:]],
+                            cwd=REPO, env=_env(4), capture_output=True, text=True, timeout=400)
+    assert single.returncode == 0, single.stderr[-3000:]
+    assert sorted(_losses(workdir)) == list(range(1, stop + 3))
+    np.testing.assert_allclose(list(_losses(workdir).values()), list(_losses(one).values()), atol=1e-6, rtol=0)

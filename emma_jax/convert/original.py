@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from etils import epath
 
-from emma_jax import vocabulary
+from emma_jax import files, vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.convert import torch_formats
 from emma_jax.convert.torch_names import WORD_EMBEDDING_KEY, from_torch_state_dict, to_torch_state_dict
@@ -91,12 +92,13 @@ def load_init_checkpoint(
 ) -> InitParams:
     """What a fine-tune starts from: a run or params folder of ours (latest step), or an original
     checkpoint (`import_original`; `config` as there). Unscanned, exactly vocab_size rows."""
-    path = Path(path)
+    path = files.as_path(path)
     if not path.exists():
         raise FileNotFoundError(f"init checkpoint {path} does not exist")
     original = path.is_file() or any((path / name).is_file() for name in (torch_formats.SAFETENSORS_FILE, torch_formats.BIN_FILE))
     if original:
-        variables, model_config, _ = import_original(path, config, allow_unsafe_pickle=allow_unsafe_pickle)
+        with files.local_copy(path) as local:
+            variables, model_config, _ = import_original(local, config, allow_unsafe_pickle=allow_unsafe_pickle)
         params = variables["params"]
     else:
         params, model_config = load_params(path)
@@ -116,7 +118,7 @@ def export_original(
     overwrite: bool = False,
     seed: int = 0,
     progress: Progress = _quiet,
-) -> Path:
+) -> epath.Path:
     """Our variables -> the original's folder and/or Lightning checkpoints, written atomically into `output`."""
     unknown = sorted(set(formats) - set(FORMATS)) + sorted(set(policies) - set(torch_formats.POLICIES))
     if unknown:
@@ -143,7 +145,7 @@ def export_original(
                 _save_torch(checkpoint, tmp / f"{policy}.ckpt")
             progress(f"writing config folders {model_name}[-action|-cr|-combined]")
             torch_formats.write_config_folders(tmp / model_name, config, tokenizer=tokenizer)
-    return Path(output)
+    return files.as_path(output)
 
 
 def _save_torch(obj: Any, path: Path) -> None:
@@ -153,12 +155,12 @@ def _save_torch(obj: Any, path: Path) -> None:
 # --- our side: params-only orbax checkpoints -----------------------------------------------------
 
 
-def save_params_checkpoint(directory: str | os.PathLike, variables: Mapping[str, Any], config: EmmaConfig, *, source: str = "") -> Path:
+def save_params_checkpoint(directory: str | os.PathLike, variables: Mapping[str, Any], config: EmmaConfig, *, source: str = "") -> epath.Path:
     """Our parameters as step 0 of an orbax checkpoint with the `params` and `config` items that
     `emma_jax.training.checkpoints.load_params` reads (unscanned, exactly vocab_size rows)."""
     import orbax.checkpoint as ocp
 
-    directory = Path(directory).absolute()
+    directory = files.as_path(directory)
     if directory.exists():
         raise FileExistsError(f"{directory}: exists; choose a new folder for the converted parameters")
     params = strip_vocabulary_padding(unstack_layers(dict(variables["params"])), config.vocab_size)

@@ -24,7 +24,7 @@ from typing import Any, Iterator, Mapping
 import ml_dtypes
 import numpy as np
 
-from emma_jax import vocabulary
+from emma_jax import files, vocabulary
 from emma_jax.configs import EmmaConfig, get_preset
 
 LIGHTNING_PREFIX = "emma."
@@ -268,7 +268,18 @@ def read_config(path: str | os.PathLike) -> EmmaConfig:
 
 @contextlib.contextmanager
 def atomic_output(target: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
-    """A temporary folder beside `target`, renamed to it only if the block completes."""
+    """A temporary folder beside `target`, renamed to it only if the block completes. For a bucket
+    (`gs://...`), a local temporary folder copied there when the block completes."""
+    if files.is_url(target):
+        remote = files.as_path(target)
+        if remote.exists() and not overwrite:
+            raise FileExistsError(f"{remote}: exists; pass overwrite=True (--overwrite) to replace it")
+        with tempfile.TemporaryDirectory() as local:
+            yield Path(local)
+            if remote.exists():
+                remote.rmtree()
+            files.copy_tree(local, remote)
+        return
     target = Path(target)
     if target.exists() and not overwrite:
         raise FileExistsError(f"{target}: exists; pass overwrite=True (--overwrite) to replace it")

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from emma_jax import vocabulary
+from emma_jax import files, vocabulary
 from emma_jax.data.batch import FILLER_TASK_ID, TASK_NAMES, BatchShape, EncodedExample, collate
 from emma_jax.evaluation import decoding, metrics
 from emma_jax.model import Emma
@@ -200,26 +200,21 @@ def write_report(report: EvalReport, workdir: str | os.PathLike, *, summary_writ
     `summary_writer` is a tensorboardX SummaryWriter to reuse; by default one is opened on
     `<workdir>/tensorboard` for this call.
     """
-    directory = os.path.join(os.fspath(workdir), "eval")
-    os.makedirs(directory, exist_ok=True)
-    stem = os.path.join(directory, f"{report.split}_step{report.step if report.step is not None else 'final'}")
-    paths = {"metrics": stem + ".json", "samples": stem + "_samples.txt"}
-    with open(paths["metrics"], "w") as f:
-        json.dump(report.to_json(), f, indent=1)
-    with open(paths["samples"], "w") as f:
-        f.write("\n\n".join(_sample_text(e) for e in report.samples) or "(no examples)")
-        f.write("\n")
-    writer = summary_writer
-    if writer is None:
-        from tensorboardX import SummaryWriter
-
-        writer = SummaryWriter(os.path.join(os.fspath(workdir), "tensorboard"), filename_suffix=".eval")
+    workdir = files.as_path(workdir)
+    directory = workdir / "eval"
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = f"{report.split}_step{report.step if report.step is not None else 'final'}"
+    paths = {"metrics": directory / f"{stem}.json", "samples": directory / f"{stem}_samples.txt"}
+    files.write_text_atomically(paths["metrics"], json.dumps(report.to_json(), indent=1))
+    samples = "\n\n".join(_sample_text(e) for e in report.samples) or "(no examples)"
+    files.write_text_atomically(paths["samples"], samples + "\n")
+    writer = summary_writer or files.tensorboard_writer(workdir / "tensorboard", filename_suffix=".eval")
     for name, value in report.scalars().items():
         writer.add_scalar(name, value, report.step or 0)
     writer.flush()
     if summary_writer is None:
         writer.close()
-    return paths
+    return {k: str(v) for k, v in paths.items()}
 
 
 class PeriodicEvaluator:

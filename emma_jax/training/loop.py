@@ -11,7 +11,6 @@ import dataclasses
 import functools
 import json
 import logging
-import os
 import time
 from typing import Any, Callable, Iterator
 
@@ -22,17 +21,19 @@ import ml_collections
 import numpy as np
 import optax
 
-from emma_jax import vocabulary
+from emma_jax import files, vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
 from emma_jax.model import Emma, init_variables
 from emma_jax.model import params as model_params
-from emma_jax.training import checkpoints, parallel
+from emma_jax.errors import RunError
+from emma_jax.training import checkpoints, parallel, preemption
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
+from emma_jax.training.metric_writer import MetricWriter
 from emma_jax.training.optimizer import Optimizer, make_optimizer
 from emma_jax.training.pretraining_data import pretraining_datasets
-from emma_jax.training.run_config import model_config, optimizer_config, validate
+from emma_jax.training.run_config import config_changes, model_config, optimizer_config, unsafe_changes, validate
 from emma_jax.training.state import TrainState, create_train_state
 from emma_jax.training.step import eval_step, train_step
 
@@ -40,7 +41,7 @@ logger = logging.getLogger(__name__)
 Batch = dict[str, np.ndarray]
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(RunError):
     """The loss became NaN or infinite; the run stopped without saving that state."""
 
 
@@ -249,36 +250,6 @@ def with_init_params(setup: Setup, state: TrainState, init: InitParams, seed: in
 # --- metrics ---------------------------------------------------------------------------------
 
 
-class MetricWriter:
-    """Logs, TensorBoard events and `metrics.jsonl` in the workdir; a no-op except on process 0."""
-
-    def __init__(self, workdir: str):
-        self.enabled = jax.process_index() == 0
-        self._tb = None
-        self._jsonl = None
-        if self.enabled:
-            from tensorboardX import SummaryWriter
-
-            os.makedirs(workdir, exist_ok=True)
-            self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
-            self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
-
-    def write(self, step: int, scalars: dict[str, float], *, log: bool = True) -> None:
-        if not self.enabled:
-            return
-        for name, value in scalars.items():
-            self._tb.add_scalar(name, value, step)
-        self._jsonl.write(json.dumps({"step": step, **scalars}) + "\n")
-        self._jsonl.flush()
-        if log:
-            logger.info("step %d: %s", step, ", ".join(f"{k}={v:.4g}" for k, v in scalars.items()))
-
-    def close(self) -> None:
-        if self.enabled:
-            self._tb.close()
-            self._jsonl.close()
-
-
 def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[str, float]:
     """{prefix/task: mean loss} for the tasks present."""
     return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
@@ -297,10 +268,32 @@ def _first_nonfinite(steps: list[int], losses: np.ndarray) -> int | None:
 # --- the loop --------------------------------------------------------------------------------
 
 
+class ConfigMismatchError(RunError):
+    """A workdir's checkpoints were saved with another config than the one requested."""
+
+
+def check_resumed_config(
+    config: ml_collections.ConfigDict, directory: Any, allowed: tuple[str, ...], step: int, saved: dict
+) -> None:
+    """Refuse to resume `step` when `config` changes keys outside SAFE_TO_CHANGE and `allowed`."""
+    changes = config_changes(saved.get("run", {}), config)
+    refused = unsafe_changes(changes, allowed)
+    if refused:
+        listed = ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in refused.items())
+        raise ConfigMismatchError(
+            f"{directory} holds checkpoints (latest step {step}) of a run with another config: {listed}. "
+            f"Nothing was changed. Use another --workdir, or resume with the new values: "
+            f"--allow_config_change={','.join(refused)}"
+        )
+    for key, (old, new) in changes.items():
+        logger.info("resuming with %s %r (was %r)", key, new, old)
+
+
 @dataclasses.dataclass
 class TrainResult:
     state: TrainState  # as checkpoints hold it (one copy)
     losses: dict[int, float]  # step (1-based count of updates done) -> training loss
+    stopped_by: str | None = None  # the signal that stopped the run early (SIGTERM, SIGINT)
 
 
 def evaluate(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float]:
@@ -318,35 +311,49 @@ def evaluate(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float
 
 def train(
     config: ml_collections.ConfigDict,
-    workdir: str,
+    workdir: files.PathLike,
     *,
     load_init: Callable[[], InitParams] | None = None,
     on_step: Callable[[int], None] | None = None,
+    allow_config_change: tuple[str, ...] = (),
 ) -> TrainResult:
     """Train (or resume from the workdir's checkpoints) to `train.num_steps`.
 
     A fresh run starts from `load_init()` (e.g. `emma_jax.convert.load_init_checkpoint` of a
-    path; a resumed run never calls it), else from random parameters.
+    path; a resumed run never calls it), else from random parameters. A resume with another
+    config than the checkpoint's is refused (ConfigMismatchError) unless the changed keys are
+    safe (`run_config.SAFE_TO_CHANGE`) or in `allow_config_change`. A start that fails leaves
+    the workdir as it found it. SIGTERM or SIGINT stops after the current step, with a checkpoint.
     """
     setup = build(config)
     t = config.train
-    train_data, val_batches = make_datasets(config, setup.model_config, workdir)
-    checkpointer = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"), keep=t.keep_checkpoints)
-    writer = MetricWriter(workdir)
+    workdir = files.as_path(workdir)
     saved_config = {"model": setup.model_config.to_dict(), "run": json.loads(config.to_json())}
-
-    restored = checkpointer.restore(restore_target(setup))
-    if restored is not None:
-        state = device_state(setup, restored.state)
-        train_data.restore(restored.data_position)
-        logger.info("resumed from step %d of %s", restored.step, checkpointer.directory)
-    else:
-        state = initial_state(setup, t.seed)
-        if load_init is not None:
-            init = load_init()
-            state = with_init_params(setup, state, init, t.seed)
-            logger.info("initialised parameters from %s", init.source)
+    with files.new_entries_removed_on_failure(workdir, enabled=jax.process_index() == 0):
+        checkpointer = checkpoints.Checkpointer(workdir / "checkpoints", keep=t.keep_checkpoints)
+        train_data = None
+        try:
+            check = functools.partial(check_resumed_config, config, checkpointer.directory, tuple(allow_config_change))
+            restored = checkpointer.restore(restore_target(setup), check_config=check, set_aside_unreadable=True)
+            checkpointer.set_aside_unfinished()
+            train_data, val_batches = make_datasets(config, setup.model_config, workdir)
+            if restored is not None:
+                state = device_state(setup, restored.state)
+                train_data.restore(restored.data_position)
+                logger.info("resumed from step %d of %s", restored.step, checkpointer.directory)
+            else:
+                state = initial_state(setup, t.seed)
+                if load_init is not None:
+                    init = load_init()
+                    state = with_init_params(setup, state, init, t.seed)
+                    logger.info("initialised parameters from %s", init.source)
+        except BaseException:
+            if train_data is not None:
+                train_data.close()
+            checkpointer.close()
+            raise
     step = int(jax.device_get(host_state(setup, state).step))
+    writer = MetricWriter(workdir, resume_step=step)
     last_saved = restored.step if restored is not None else None
 
     losses: dict[int, float] = {}
@@ -371,7 +378,7 @@ def train(
             )
         for s, m in zip(steps, fetched):
             losses[s] = float(m["loss"])
-            writer.write(s, {"train/loss": losses[s]}, log=False)
+            writer.write(s, {"train/loss": losses[s]})
         elapsed = time.perf_counter() - timer[0]
         steps_per_s = (step - timer[1]) / max(elapsed, 1e-9)
         last = fetched[-1]
@@ -389,26 +396,42 @@ def train(
         task_count = sum(np.asarray(m["task_count"]) for m in fetched)
         scalars.update(task_losses("train/loss", task_sum, task_count))
         writer.write(step, scalars)
+        logger.info("step %d: %s", step, ", ".join(f"{k}={v:.4g}" for k, v in scalars.items()))
         pending, timer = [], (time.perf_counter(), step)
 
+    stopped_by = None
     try:
-        while step < t.num_steps:
-            state, metrics = setup.step_fn(state, setup.to_device(next(train_data)))
-            step += 1
-            pending.append((step, metrics))
-            checkpoint_now = step % t.checkpoint_every == 0 or step == t.num_steps
-            if step % t.log_every == 0 or checkpoint_now:
-                flush()
-            if t.eval_every and (step % t.eval_every == 0 or step == t.num_steps):
-                writer.write(step, evaluate(setup, state.params, val_batches))
-            if checkpoint_now:
-                checkpointer.save(host_state(setup, state), train_data.state(), saved_config)
-                last_saved = step
-            if on_step is not None:
-                on_step(step)
+        with preemption.Watch() as watch:
+            while step < t.num_steps:
+                state, metrics = setup.step_fn(state, setup.to_device(next(train_data)))
+                step += 1
+                pending.append((step, metrics))
+                stopping = watch.reached(step)
+                checkpoint_now = step % t.checkpoint_every == 0 or step == t.num_steps or stopping
+                logged = step % t.log_every == 0 or checkpoint_now
+                evaluated = bool(t.eval_every) and (step % t.eval_every == 0 or step == t.num_steps)
+                if logged:
+                    flush()
+                if evaluated:
+                    writer.write(step, evaluate(setup, state.params, val_batches))
+                if logged or evaluated:
+                    writer.sync()  # this step's line is written before its checkpoint
+                if checkpoint_now:
+                    checkpointer.save(host_state(setup, state), train_data.state(), saved_config)
+                    last_saved = step
+                checkpointer.check_save()
+                if on_step is not None:
+                    on_step(step)
+                if stopping:
+                    stopped_by = watch.signal_name
+                    break
         flush()
+        checkpointer.wait()
+        if stopped_by is not None:
+            logger.warning("stopped by %s at step %d of %d; checkpoint step %d saved in %s. Run the same command "
+                           "again to resume.", stopped_by, step, t.num_steps, step, checkpointer.directory)
     finally:
         train_data.close()
-        checkpointer.close()
         writer.close()
-    return TrainResult(host_state(setup, state), losses)
+        checkpointer.close()
+    return TrainResult(host_state(setup, state), losses, stopped_by)

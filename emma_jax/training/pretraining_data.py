@@ -14,11 +14,14 @@ from __future__ import annotations
 import logging
 import os
 import re
+import tempfile
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import ml_collections
+from etils import epath
 
+from emma_jax import files
 from emma_jax.data import instances as inst
 from emma_jax.data import pipeline as pl
 from emma_jax.data import synthetic, tfds_builder
@@ -64,26 +67,30 @@ def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[
     return [line for line in lines if line.strip()]
 
 
-def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: str, variant: str = "base") -> Tokenizer:
+def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: files.PathLike, variant: str = "base") -> Tokenizer:
     """A sentencepiece model trained on `lines()` into `<workdir>/tokenizer` (deterministic, one
-    thread), or the one already there (then `lines` is not called).
+    thread), or the one already there (then `lines` is not called). The workdir may be remote:
+    training and loading happen in a local temporary folder.
 
-    Every process of a multi-host run trains the same model under its own name and moves it into
-    place atomically, so none reads a half-written file.
+    Every process of a multi-host run trains the same model and moves its own copy into place
+    atomically, so none reads a half-written file.
     """
-    directory = Path(workdir) / "tokenizer"
-    model = directory / "sentencepiece.model"
-    if not model.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        own = directory / f"generated_{os.getpid()}"
-        text = own.with_suffix(".txt")
-        text.write_text("\n".join(lines()) + "\n")
-        trained = train_sentencepiece(text, own, vocab_size=GENERATED_TOKENIZER_PIECES)
-        os.replace(trained, model)
-        for leftover in (text, own.with_suffix(".vocab")):
-            leftover.unlink(missing_ok=True)
-        logger.info("trained a %d-piece sentencepiece tokenizer on the generated text: %s", GENERATED_TOKENIZER_PIECES, model)
-    return load_tokenizer(model, variant)
+    model = files.as_path(workdir) / "tokenizer" / "sentencepiece.model"
+    with tempfile.TemporaryDirectory() as local:
+        local_model = Path(local) / model.name
+        if model.exists():
+            model.copy(local_model)
+        else:
+            logger.info("training a %d-piece sentencepiece tokenizer on the generated text", GENERATED_TOKENIZER_PIECES)
+            text = Path(local) / "text.txt"
+            text.write_text("\n".join(lines()) + "\n")
+            os.replace(train_sentencepiece(text, Path(local) / "generated", vocab_size=GENERATED_TOKENIZER_PIECES), local_model)
+            model.parent.mkdir(parents=True, exist_ok=True)
+            own = model.parent / f".{model.name}.{os.getpid()}"
+            epath.Path(local_model).copy(own, overwrite=True)
+            own.replace(model)
+            logger.info("tokenizer written to %s", model)
+        return load_tokenizer(local_model, variant)
 
 
 def _splits(d: ml_collections.ConfigDict):

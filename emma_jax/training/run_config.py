@@ -7,7 +7,8 @@ sub-tree, values that cannot work together) before anything is built.
 
 from __future__ import annotations
 
-from typing import Any
+import json
+from typing import Any, Iterable, Mapping
 
 import ml_collections
 
@@ -112,6 +113,54 @@ def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigD
     c.optimizer.peak_learning_rate, c.optimizer.warmup_steps, c.optimizer.weight_decay = 1e-4, 1_000, 0.01
     c.downstream.update(downstream_settings(**downstream))
     return c
+
+
+# What a resumed run may change without --allow_config_change: where it runs (the mesh, a device
+# count), the input workers, how long it runs and how often it logs, evaluates and checkpoints
+# (a schedule that follows train.num_steps stretches with it). Prefixes of dotted keys; every
+# other key changes shapes or what a step computes.
+SAFE_TO_CHANGE = (
+    "parallel",
+    "data.num_workers",
+    "train.num_steps",
+    "train.log_every",
+    "train.eval_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "optimizer.schedule_steps",
+    "downstream.init_checkpoint",  # read by a fresh run only
+)
+
+
+def flat_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{dotted key: value} of a config as JSON holds it (tuples are lists)."""
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping) and value:
+            flat.update(flat_config(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def config_changes(saved: Mapping[str, Any], config: ml_collections.ConfigDict) -> dict[str, tuple[Any, Any]]:
+    """{key: (saved value, value now)} for every key whose value differs. A key the saved config
+    lacks (saved by an older version) counts as its default; one it has beyond the keys of now
+    counts only inside a free-form dict (`model.overrides`)."""
+    now = flat_config(json.loads(config.to_json()))
+    before = {**flat_config(json.loads(default_config().to_json())), **flat_config(saved)}
+    dropped = [k for k in before if k not in now and k.rpartition(".")[0] in now]
+    return {k: (before.get(k), now.get(k)) for k in [*now, *dropped] if before.get(k) != now.get(k)}
+
+
+def _covered(key: str, prefixes: Iterable[str]) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in prefixes)
+
+
+def unsafe_changes(changes: Mapping[str, tuple[Any, Any]], allowed: Iterable[str] = ()) -> dict[str, tuple[Any, Any]]:
+    """The changes neither SAFE_TO_CHANGE nor `allowed` (dotted keys or their prefixes) cover."""
+    allowed = tuple(allowed)
+    return {k: v for k, v in changes.items() if not _covered(k, SAFE_TO_CHANGE + allowed)}
 
 
 def _unknown_keys(config: Any, reference: Any, prefix: str = "") -> list[str]:

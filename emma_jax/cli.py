@@ -1,0 +1,66 @@
+"""What the launchers share: one line for an error the user can fix, and quiet libraries.
+
+An error caused by an input (a bad file, key, config or missing extra: RunError, ValueError,
+OSError, ModuleNotFoundError) prints as `error: <message>` and exits 1; any other exception keeps
+its traceback. `--verbosity=1` (absl's flag) shows tracebacks and the libraries' INFO logs.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Callable
+
+from absl import app, flags
+from absl import logging as absl_logging
+
+from emma_jax.errors import RunError
+
+USER_ERRORS = (RunError, ValueError, OSError, ModuleNotFoundError)
+
+
+def _verbose() -> bool:
+    return flags.FLAGS["verbosity"].present and flags.FLAGS.verbosity >= 1
+
+
+class _DropLibraryErrors(logging.Filter):
+    """Drops orbax's ERROR records (tracebacks of a failed background save or restore): the
+    failure reaches the run as an exception, which it reports in one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno >= logging.ERROR and "/orbax/" in record.pathname)
+
+
+def _without_closed_loop_callbacks(hook: Callable) -> Callable:
+    """`sys.unraisablehook` minus "Event loop is closed": TensorStore's late callbacks to the loop
+    of an orbax read that already failed (the run reports that failure itself)."""
+
+    def unraisable(info) -> None:
+        if not (isinstance(info.exc_value, RuntimeError) and str(info.exc_value) == "Event loop is closed"):
+            hook(info)
+
+    return unraisable
+
+
+def quiet_libraries() -> None:
+    """absl/orbax/jax at WARNING and without orbax's error tracebacks, unless --verbosity is set."""
+    if flags.FLAGS["verbosity"].present:
+        return
+    absl_logging.set_verbosity(absl_logging.WARNING)
+    logging.getLogger("absl").addFilter(_DropLibraryErrors())
+    sys.unraisablehook = _without_closed_loop_callbacks(sys.unraisablehook)
+
+
+def run(main: Callable[[list[str]], None]) -> None:
+    """`absl.app.run(main)`, printing a USER_ERRORS exception as one line and exiting 1."""
+
+    def checked(argv: list[str]) -> None:
+        try:
+            main(argv)
+        except USER_ERRORS as error:
+            if _verbose():
+                raise
+            print(f"error: {error}", file=sys.stderr, flush=True)
+            sys.exit(1)
+
+    app.run(checked)
