@@ -154,14 +154,15 @@ def _validation_batches(config, model_cfg, run_dir) -> list:
 def _tokenizer(config, run_dir, variant: str):
     """--tokenizer, else the run's: data.tokenizer or the one a generated run trained (None: no tokenizer)."""
     from emma_jax.data.tokenizer import load_tokenizer
-    from emma_jax.training.pretraining_data import workdir_tokenizer
 
     path = _TOKENIZER.value or config.data.tokenizer
     if path:
         return load_tokenizer(path, variant=variant)
-    if (run_dir / "tokenizer" / "sentencepiece.model").exists():
-        return workdir_tokenizer(lambda: [], run_dir, variant)  # copies a remote run's model here
-    return None
+    generated = run_dir / "tokenizer" / "sentencepiece.model"
+    if not generated.exists():
+        return None
+    with files.local_copy(generated) as local:  # sentencepiece reads a local file
+        return load_tokenizer(local, variant=variant)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -17,24 +16,15 @@ import numpy as np
 import pytest
 
 from emma_jax.training import checkpoints
+from tiny_runs import tiny_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 4
-CONFIG = textwrap.dedent(
-    f"""
-    from emma_jax.training.run_config import default_config
-
-    def get_config():
-        c = default_config()
-        c.model.overrides = {{"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128]}}
-        c.model.scan_layers = True
-        c.model.vocab_pad_multiple = 4
-        c.data.update(num_examples=16, num_frames=1, num_objects=3, text_length=5, target_length=4)
-        c.train.update(batch_size=8, num_steps={STEPS}, log_every=1, checkpoint_every=2, eval_every=2)
-        c.optimizer.update(peak_learning_rate=1e-2, warmup_steps=1, schedule_steps={STEPS})
-        c.parallel.update(data=2, model=2, rules="fsdp_tensor_parallel")
-        return c
-    """
+CONFIG = tiny_run_config(
+    train=dict(batch_size=8, num_steps=STEPS, log_every=1, checkpoint_every=2, eval_every=2),
+    optimizer=dict(peak_learning_rate=1e-2, warmup_steps=1, schedule_steps=STEPS),
+    parallel=dict(data=2, model=2, rules="fsdp_tensor_parallel"),
+    model=dict(vocab_pad_multiple=4),
 )
 
 

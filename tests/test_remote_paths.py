@@ -124,7 +124,7 @@ def test_the_converter_writes_to_and_reads_from_a_bucket(fake_bucket):
     variables = jax.tree.map(np.asarray, nn.meta.unbox(init_variables(Emma(EMMA_TINY), jax.random.PRNGKey(0))))
     out = original.export_original(variables, EMMA_TINY, f"{BUCKET}/out", formats=["hf"])
     assert str(out) == f"{BUCKET}/out"
-    assert sorted(p.name for p in (fake_bucket / "out" / "hf").iterdir()) >= ["config.json", "model.safetensors", "pytorch_model.bin"]
+    assert {"config.json", "model.safetensors", "pytorch_model.bin"} <= {p.name for p in (fake_bucket / "out" / "hf").iterdir()}
     init = original.load_init_checkpoint(f"{BUCKET}/out/hf")  # copied to a local folder for torch/safetensors
     assert init.source == f"{BUCKET}/out/hf" and init.config == EMMA_TINY
     np.testing.assert_array_equal(init.params["word_embeddings"]["embedding"], variables["params"]["word_embeddings"]["embedding"])

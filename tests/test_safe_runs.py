@@ -8,29 +8,19 @@ import shutil
 import struct
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from emma_jax.training import checkpoints, loop
+from tiny_runs import tiny_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 N, EVERY = 12, 3
-CONFIG = textwrap.dedent(
-    f"""
-    from emma_jax.training.run_config import default_config
-
-    def get_config():
-        c = default_config()
-        c.model.overrides = {{"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128]}}
-        c.model.scan_layers = True
-        c.data.update(num_examples=16, num_frames=1, num_objects=3, text_length=5, target_length=4)
-        c.train.update(batch_size=8, num_steps={N}, log_every=1, checkpoint_every={EVERY}, eval_every=0)
-        c.optimizer.update(peak_learning_rate=1e-2, warmup_steps=0.2, schedule_steps={N})  # fixed when num_steps changes
-        return c
-    """
+CONFIG = tiny_run_config(
+    train=dict(batch_size=8, num_steps=N, log_every=1, checkpoint_every=EVERY, eval_every=0),
+    optimizer=dict(peak_learning_rate=1e-2, warmup_steps=0.2, schedule_steps=N),  # fixed when num_steps changes
 )
 
 
