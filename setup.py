@@ -21,12 +21,15 @@ INSTALL_REQUIRES = [
     "safetensors>=0.4",  # torch-free reading and writing of model.safetensors.
     "tensorboardX>=2.6",  # TensorBoard event files without TensorFlow.
     "pycocoevalcap>=1.2",  # the standard captioning BLEU-4 and CIDEr scorers.
+    "matplotlib>=3.8",  # the loss plot every run writes (loss.png).
 ]
 
 EXTRAS_REQUIRE = {
     "test": ["pytest>=8"],
     # The converter's .bin / Lightning .ckpt paths; the exact pin avoids a multi-GB download.
     "torch": ["torch==2.13.0"],
+    # The viewer for the event files runs write (`tensorboard --logdir=RUN_DIR/tensorboard`).
+    "tensorboard": ["tensorboard>=2.16"],
 }
 
 setup(

@@ -16,12 +16,7 @@ from emma_jax.training.run_config import default_config
 
 def get_config():
     config = default_config()
-    config.model.preset = "emma-tiny-combined"
-    config.model.overrides = {
-        "d_model": 128, "encoder_ffn_dim": 256, "decoder_ffn_dim": 256, "encoder_layers": 2,
-        "decoder_layers": 2, "attention_window": (128, 128), "dropout": 0.0,
-    }  # fmt: skip
-    config.model.scan_layers = True  # compiles faster on CPU
+    config.model.preset = "emma-mini-combined"  # the quick run's model, with the combined vocabulary
     config.data.source = "generated_simbot"
     config.data.num_examples = 300
     config.data.num_validation_examples = 60

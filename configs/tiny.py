@@ -1,10 +1,15 @@
-"""The README's quick run: emma-tiny pretrained on a generated dataset, about a minute on a 2-core CPU.
+"""The README's quick run: emma-mini pretrained on a generated dataset, about two minutes on a
+2-core CPU, its checkpoint then evaluated by generation:
 
     python launch/pretrain.py --config=configs/tiny.py --workdir=runs/tiny
+    python launch/eval.py --config=configs/tiny.py --checkpoint=runs/tiny
 
-The dataset (64 instances with captions, QA pairs, regions and scene graphs over random region
-features) and a small sentencepiece tokenizer are generated deterministically from
-`data.seed`; all seven pretraining tasks are mixed by the capped temperature sampler.
+The dataset (256 training and 32 validation instances, emma_jax.data.synthetic) is generated
+deterministically from `data.seed`: coloured objects whose region features follow from their
+noun and colour, with captions, questions, region descriptions and scene graphs that follow
+from those facts and the boxes, so the model has something to learn. A small sentencepiece
+tokenizer is trained on its text; all seven pretraining tasks are mixed by the capped
+temperature sampler. The validation split is decoded and scored at steps 600 and 1200.
 """
 
 from emma_jax.training.run_config import default_config
@@ -12,19 +17,19 @@ from emma_jax.training.run_config import default_config
 
 def get_config():
     config = default_config()
-    config.model.preset = "emma-tiny"
-    config.model.scan_layers = True  # compiles faster on CPU
+    config.model.preset = "emma-mini"
     config.data.source = "generated"
-    config.data.num_examples = 64
-    config.data.num_validation_examples = 16
+    config.data.num_examples = 256
+    config.data.num_validation_examples = 32
     config.data.objects_per_frame = 8
-    config.data.text_length = 40
-    config.data.target_length = 24
+    config.data.text_length = 32
+    config.data.target_length = 16
     config.train.batch_size = 8
-    config.train.num_steps = 300
-    config.train.log_every = 25
-    config.train.eval_every = 100
-    config.train.checkpoint_every = 100
-    config.optimizer.peak_learning_rate = 3e-3
+    config.train.num_steps = 1200
+    config.train.log_every = 100
+    config.train.eval_every = 600
+    config.train.checkpoint_every = 600
+    config.eval.generation = True
+    config.optimizer.peak_learning_rate = 1e-3
     config.optimizer.warmup_steps = 0.1
     return config

@@ -23,12 +23,15 @@ def _verbose() -> bool:
     return flags.FLAGS["verbosity"].present and flags.FLAGS.verbosity >= 1
 
 
-class _DropLibraryErrors(logging.Filter):
-    """Drops orbax's ERROR records (tracebacks of a failed background save or restore): the
-    failure reaches the run as an exception, which it reports in one line."""
+class _DropLibraryNoise(logging.Filter):
+    """Drops orbax's ERROR records (tracebacks of a failed background save or restore: the
+    failure reaches the run as an exception, which it reports in one line) and TFDS's warning
+    that a dataset folder about to be written has no dataset_info.json yet."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not (record.levelno >= logging.ERROR and "/orbax/" in record.pathname)
+        if record.levelno >= logging.ERROR and "/orbax/" in record.pathname:
+            return False
+        return not ("/tensorflow_datasets/" in record.pathname and "has no dataset_info.json" in record.getMessage())
 
 
 def _without_closed_loop_callbacks(hook: Callable) -> Callable:
@@ -42,12 +45,29 @@ def _without_closed_loop_callbacks(hook: Callable) -> Callable:
     return unraisable
 
 
-def quiet_libraries() -> None:
-    """absl/orbax/jax at WARNING and without orbax's error tracebacks, unless --verbosity is set."""
+class _OurLines(logging.Formatter):
+    """`HH:MM:SS message`; warnings and errors say so: `HH:MM:SS warning: message`."""
+
+    def __init__(self):
+        super().__init__("%(asctime)s %(message)s", datefmt="%H:%M:%S")
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        mark = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+        return f"{record.asctime} {mark}{record.message}"
+
+
+def quiet_libraries(level: int = logging.INFO) -> None:
+    """Our loggers print plain `HH:MM:SS message` lines at `level`; absl/orbax/jax/TFDS only
+    their warnings, without orbax's error tracebacks, unless --verbosity is set."""
+    ours = logging.getLogger("emma_jax")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_OurLines())
+    ours.handlers, ours.propagate = [handler], False
+    ours.setLevel(level)
     if flags.FLAGS["verbosity"].present:
         return
     absl_logging.set_verbosity(absl_logging.WARNING)
-    logging.getLogger("absl").addFilter(_DropLibraryErrors())
+    logging.getLogger("absl").addFilter(_DropLibraryNoise())
     sys.unraisablehook = _without_closed_loop_callbacks(sys.unraisablehook)
 
 

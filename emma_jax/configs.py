@@ -181,7 +181,7 @@ EMMA_SMALL = EmmaConfig(
     max_frame_embeddings=256,
     attention_window=(128,) * 3,
 )
-EMMA_TINY = EMMA_SMALL.replace(
+EMMA_TINY = EMMA_SMALL.replace(  # the original's heriot-watt/emma-tiny: a test size, too small to learn
     d_model=8,
     encoder_attention_heads=4,
     decoder_attention_heads=4,
@@ -189,16 +189,31 @@ EMMA_TINY = EMMA_SMALL.replace(
     decoder_ffn_dim=32,
     max_decoder_position_embeddings=32,
 )
+# Ours (no released checkpoint): the quick run's and the DTC demo's model, small enough to train
+# in minutes on two CPU cores and large enough to learn the generated data.
+EMMA_MINI = EMMA_SMALL.replace(
+    d_model=128,
+    encoder_layers=2,
+    decoder_layers=2,
+    encoder_attention_heads=4,
+    decoder_attention_heads=4,
+    encoder_ffn_dim=256,
+    decoder_ffn_dim=256,
+    max_decoder_position_embeddings=64,
+    attention_window=(128,) * 2,
+    dropout=0.0,
+)
 
 PRESETS: dict[str, EmmaConfig] = {
     "emma-tiny": EMMA_TINY,
+    "emma-mini": EMMA_MINI,
     "emma-small": EMMA_SMALL,
     "emma-base": EMMA_BASE,
 }
 
 
 def get_preset(name: str) -> EmmaConfig:
-    """A released size by name (emma-tiny, emma-small, emma-base), optionally '-action' etc."""
+    """A size by name (emma-tiny, emma-mini, emma-small, emma-base), optionally '-action' etc."""
     for size, config in PRESETS.items():
         if name == size:
             return config

@@ -34,10 +34,13 @@ def is_url(path: PathLike) -> bool:
     return "://" in os.fspath(path)
 
 
-def write_text_atomically(path: epath.Path, text: str) -> None:
-    """Write `text` to a temporary file beside `path`, then rename it over `path`."""
+def write_atomically(path: epath.Path, content: str | bytes) -> None:
+    """Write `content` to a temporary file beside `path`, then rename it over `path`."""
     tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
-    tmp.write_text(text)
+    if isinstance(content, bytes):
+        tmp.write_bytes(content)
+    else:
+        tmp.write_text(content)
     tmp.replace(path)
 
 

@@ -39,6 +39,7 @@ def _reader(path: str, policy: sources.ErrorPolicy, report: sources.SkipReport):
 
 def main(argv) -> None:
     del argv
+    cli.quiet_libraries()
     reports = {}
     if _SOURCE.value == "synthetic":
         n = _NUM_SYNTHETIC.value

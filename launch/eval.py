@@ -48,16 +48,17 @@ def checkpoint_paths(path: str):
 def main(argv) -> None:
     del argv
     cli.quiet_libraries()
-    logging.getLogger("emma_jax").setLevel(logging.INFO)
     import dataclasses
 
     import jax.numpy as jnp
 
     from emma_jax import vocabulary
+    from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import evaluate
     from emma_jax.model import Emma, check_params
-    from emma_jax.training import checkpoints
+    from emma_jax.training import checkpoints, loop
     from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
+    from emma_jax.training.pretraining_data import run_tokenizer
     from emma_jax.training.run_config import model_config
 
     config = _CONFIG.value
@@ -68,18 +69,24 @@ def main(argv) -> None:
     model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
     check_params(params, model)
 
+    log = logging.getLogger("emma_jax.eval")
     if config.data.source in DOWNSTREAM_SOURCES:
         report, decoding_config = _downstream_report(config, model, params, run_dir, step)
     else:
         decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
-        batches = _validation_batches(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
-        tokenizer = _tokenizer(config, run_dir, vocabulary.variant_for_size(model_cfg.vocab_size))
-        decode_text = _text_decoder(tokenizer) if tokenizer is not None else evaluate.ids_to_text
+        train, batches = loop.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
+        train.close()
+        variant = vocabulary.variant_for_size(model_cfg.vocab_size)
+        tokenizer = load_tokenizer(_TOKENIZER.value, variant) if _TOKENIZER.value else run_tokenizer(config, run_dir, variant)
+        decode_text = evaluate.ids_to_text if tokenizer is None else evaluate.tokenizer_text_decoder(tokenizer)
+        log.info("decoding %d validation batches (the first compiles the decoder)", len(batches))
         report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
                                    decode_text=decode_text, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
-    logging.getLogger("emma_jax.eval").info("evaluated %d examples of %r at step %d with %s; wrote %s",
-                                            report.num_examples, _SPLIT.value, step, dataclasses.asdict(decoding_config), paths)
+    settings = {k: v for k, v in dataclasses.asdict(decoding_config).items() if k in ("max_length", "min_length", "num_beams")}
+    print(f"{_SPLIT.value} split of {checkpoint_dir / str(step)}: {report.num_examples} examples, decoding {settings}")
+    print(evaluate.metrics_table(report))
+    print("\n".join(f"{name}: {path}" for name, path in paths.items()))
 
 
 def _decoding_config(default_max_length: int, default_beams: int):
@@ -92,20 +99,12 @@ def _decoding_config(default_max_length: int, default_beams: int):
     )  # fmt: skip
 
 
-def _text_decoder(tokenizer):
-    """Ids -> text, special tokens kept; ids the tokenizer lacks (a small tokenizer beside the full
-    vocabulary of a preset) read as <unk>."""
-    from emma_jax import vocabulary
-
-    known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID
-    return lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
-
-
 def _downstream_report(config, model, params, run_dir, step: int):
     """CR / AE / VG scores on the run's validation instructions: CR with its forced first tokens,
     AE prompted with the gold past actions (emma_jax.evaluation.downstream)."""
     from emma_jax.evaluation import decoding
     from emma_jax.evaluation import downstream as ev
+    from emma_jax.evaluation import evaluate
     from emma_jax.training.downstream_data import validation_examples
 
     examples, tokenizer, collate_chunk = validation_examples(config, model.config, run_dir)
@@ -118,51 +117,12 @@ def _downstream_report(config, model, params, run_dir, step: int):
         lambda batch, prefix, allowed: decoding.generate(
             model, params, batch, decoding_config, decoder_prefix=prefix, allowed_tokens=allowed
         ).tokens,
-        _text_decoder(tokenizer),
+        evaluate.tokenizer_text_decoder(tokenizer),
         routing_allowed=decoding.allowed_token_mask(model.config.vocab_size, first_tokens),
         batch_size=config.train.batch_size,
     )
     report = ev.eval_report(predictions, examples, split=_SPLIT.value, step=step, samples_per_task=_SAMPLES.value)
     return report, decoding_config
-
-
-def _batch_shape(config):
-    from emma_jax.data.batch import BatchShape
-
-    d = config.data
-    return BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
-
-
-def _validation_batches(config, model_cfg, run_dir) -> list:
-    """The run's validation batches, as the training loop makes them (each example once)."""
-    from emma_jax.data.batch import synthetic_examples
-    from emma_jax.evaluation import evaluate
-    from emma_jax.training.pretraining_data import pretraining_datasets
-
-    d = config.data
-    if d.source != "synthetic":
-        train, validation = pretraining_datasets(config, run_dir, process_index=0, process_count=1)
-        train.close()
-        return validation
-    examples = synthetic_examples(
-        d.num_validation_examples, _batch_shape(config), seed=d.seed + 1, vocab_size=model_cfg.vocab_size,
-        scene_features_dim=model_cfg.scene_features_dim, object_features_dim=model_cfg.object_features_dim,
-    )
-    return evaluate.batches_from_examples(examples, _batch_shape(config))
-
-
-def _tokenizer(config, run_dir, variant: str):
-    """--tokenizer, else the run's: data.tokenizer or the one a generated run trained (None: no tokenizer)."""
-    from emma_jax.data.tokenizer import load_tokenizer
-
-    path = _TOKENIZER.value or config.data.tokenizer
-    if path:
-        return load_tokenizer(path, variant=variant)
-    generated = run_dir / "tokenizer" / "sentencepiece.model"
-    if not generated.exists():
-        return None
-    with files.local_copy(generated) as local:  # sentencepiece reads a local file
-        return load_tokenizer(local, variant=variant)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
-"""Print the trainable parameter counts of the released EMMA sizes.
+"""Print the trainable parameter counts of the EMMA sizes (the released ones and emma-mini).
 
-    python launch/param_count.py                    # emma-tiny, emma-small, emma-base
+    python launch/param_count.py                    # emma-tiny, emma-mini, emma-small, emma-base
     python launch/param_count.py --configs=path/to/config.json
 """
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import sys
 
 from absl import flags
 from ml_collections import config_flags
@@ -56,7 +57,8 @@ def main(argv) -> None:
     elif _DISTRIBUTED.value:
         jax.distributed.initialize()
     cli.quiet_libraries()
-    logging.getLogger("emma_jax").setLevel(logging.INFO if jax.process_index() == 0 else logging.WARNING)
+    if jax.process_index() > 0:
+        logging.getLogger("emma_jax").setLevel(logging.WARNING)
 
     from emma_jax.convert import load_init_checkpoint
     from emma_jax.training import loop
@@ -64,8 +66,38 @@ def main(argv) -> None:
     config = _CONFIG.value
     path = _INIT.value or config.downstream.init_checkpoint
     load_init = functools.partial(load_init_checkpoint, path, _INIT_CONFIG.value, allow_unsafe_pickle=_UNSAFE.value)
-    loop.train(config, _WORKDIR.value, load_init=load_init if path else None,
-               allow_config_change=tuple(_ALLOW_CHANGE.value))
+    result = loop.train(config, _WORKDIR.value, load_init=load_init if path else None,
+                        allow_config_change=tuple(_ALLOW_CHANGE.value))
+    if jax.process_index() == 0:
+        print(_summary(result, config), flush=True)
+
+
+def _summary(result, config) -> str:
+    """The closing block: the run's last figures (from its metrics.jsonl) and what to run next."""
+    import shlex
+
+    from emma_jax import files
+    from emma_jax.training import report
+    from emma_jax.training.metric_writer import METRICS_FILE, read_metrics
+
+    workdir = files.as_path(_WORKDIR.value)
+    overrides = [a for a in sys.argv[1:] if a.startswith("--config.")]
+    config_file = config_flags.get_config_filename(flags.FLAGS["config"])
+    evaluate = ["python", "launch/eval.py", f"--config={config_file}", f"--checkpoint={workdir}", *overrides]
+    convert = ["python", "launch/convert.py", "--direction=to_original", f"--input={workdir}",
+               f"--output={workdir / 'original'}"]
+    tokenizer = config.data.tokenizer or (workdir / "tokenizer" / "sentencepiece.model")
+    convert.append(f"--tokenizer={tokenizer}")
+    plot = workdir / report.PLOT_FILE
+    head = report.headline(step=result.step, num_steps=config.train.num_steps, start_step=result.start_step,
+                           wall_s=result.wall_s, compile_s=result.compile_s, stopped_by=result.stopped_by)
+    return report.summary(
+        headline=head,
+        figures=report.Figures.from_records(read_metrics(workdir / METRICS_FILE)),
+        checkpoint=result.checkpoint,
+        plot=str(plot) if plot.exists() else None,
+        next_commands=[shlex.join(evaluate), shlex.join(convert) + "   # needs the torch extra"],
+    )
 
 
 if __name__ == "__main__":

@@ -80,7 +80,7 @@ def save_checkpoint(directory, preset, step=3, seed=0):
 
 
 def run_launcher(*args, source="synthetic"):
-    argv = [sys.executable, SCRIPT, f"--config={TINY_CONFIG}", f"--config.data.source={source}",
+    argv = [sys.executable, SCRIPT, f"--config={TINY_CONFIG}", "--config.model.preset=emma-tiny", f"--config.data.source={source}",
             "--config.data.target_length=6", "--config.data.num_validation_examples=12", *args]
     return subprocess.run(argv, capture_output=True, text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
@@ -97,6 +97,9 @@ def test_launch_eval_writes_metrics_samples_and_tensorboard(tmp_path):
     samples = (tmp_path / "eval" / "validation_step3_samples.txt").read_text()
     assert "prediction:" in samples and "input:" in samples
     assert any(name.endswith(".eval") for name in os.listdir(tmp_path / "tensorboard"))
+    table = {line.split()[0]: line.split()[1] for line in result.stdout.splitlines()[2:] if line.split()[:1] in ([t] for t in written["counts"])}
+    assert table == {task: str(count) for task, count in written["counts"].items()}  # the console table
+    assert (tmp_path / "eval" / "validation_step3_samples.html").read_text().startswith("<!doctype html>")
 
 
 def test_launch_eval_on_generated_instances_decodes_with_the_runs_tokenizer(tmp_path):

@@ -27,7 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _train_instances():
-    return synthetic.synthetic_instances(NUM_TRAIN, seed=SEED, max_regions=8, max_frames=2)
+    """Half of them small enough for the 4-object bucket, so that both buckets occur."""
+    small = synthetic.synthetic_instances(NUM_TRAIN // 2, seed=SEED, max_regions=4, max_frames=2)
+    return small + synthetic.synthetic_instances(NUM_TRAIN // 2, seed=SEED + 2, max_regions=8, max_frames=2)
 
 
 @pytest.fixture(scope="module")
@@ -106,8 +108,10 @@ def test_batches_have_bucket_shapes_and_are_deterministic(dataset, example_fn):
         assert batch["language_token_ids"].shape == (4, shape.text_length)
         assert batch["labels"].shape == (4, shape.target_length)
         assert batch["attention_mask"].shape == (4, shape.encoder_length)
-        real = batch["attention_mask"][:, shape.num_frames : shape.num_frames + n].sum(1)
-        assert real.max() <= n and (shape is BUCKETS_4[0] or real.max() > 4)  # smallest bucket that fits
+        frames = batch["attention_mask"][:, : shape.num_frames].sum(1)
+        objects = batch["attention_mask"][:, shape.num_frames : shape.num_frames + n].sum(1)
+        needs_the_larger = (frames > 1) | (objects > BUCKETS_4[0].num_objects)
+        assert objects.max() <= n and (shape is BUCKETS_4[0]) != needs_the_larger.any()  # smallest bucket that fits
     assert object_sizes == {4, 16}  # both buckets occur over 6 steps
 
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 import array
 import dataclasses
 import json
+import logging
+import sys
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
@@ -25,6 +27,8 @@ import tensorflow_datasets as tfds
 
 from emma_jax.data import instances as inst
 from emma_jax.data.tasks.pretraining import PRETRAINING_TASKS, task_items
+
+logger = logging.getLogger(__name__)
 
 _INDEX_FILE = "task_index.npz"
 
@@ -124,6 +128,13 @@ class EmmaPretraining(tfds.core.GeneratorBasedBuilder):
             metadata=TaskIndex(),
         )
 
+    # TFDS prints these two to stdout in bold, worded for downloads; we build from local instances.
+    def _log_download_bytes(self) -> None:
+        logger.info("writing the dataset to %s", self.data_dir)
+
+    def _log_download_done(self) -> None:
+        logger.info("dataset written to %s", self.data_dir)
+
     def _split_generators(self, dl_manager):
         if not self._split_sources:
             raise ValueError("EmmaPretraining needs split_sources (split -> callable yielding instances) to build")
@@ -147,6 +158,7 @@ def build(
     builder = EmmaPretraining(data_dir=str(data_dir), split_sources=split_sources)
     if builder.is_prepared():
         raise FileExistsError(f"{builder.data_dir} already holds a dataset; remove it or choose another data_dir")
+    tfds.display_progress_bar(sys.stderr.isatty())  # progress bars only where \r redraws them
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(num_shards=num_shards))
     return builder
 

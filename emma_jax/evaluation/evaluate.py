@@ -14,6 +14,7 @@ target is the box of the object its `<vis_token_n>` names.
 from __future__ import annotations
 
 import dataclasses
+import html
 import json
 import logging
 import os
@@ -36,6 +37,13 @@ def ids_to_text(ids: Sequence[int]) -> str:
     return " ".join(names[t] if 0 <= t < len(names) else f"#{t}" for t in map(int, ids))
 
 
+def tokenizer_text_decoder(tokenizer) -> TextDecoder:
+    """Ids -> text with special tokens kept; ids the tokenizer lacks (a small tokenizer beside
+    the full vocabulary of a preset) read as <unk>."""
+    known = lambda i: i if i < tokenizer.vocab_size else vocabulary.UNK_ID  # noqa: E731
+    return lambda ids: tokenizer.decode([known(int(i)) for i in ids], skip_special_tokens=False)
+
+
 @dataclasses.dataclass(frozen=True)
 class DecodedExample:
     """One evaluated row: ids and text of prediction and target, its input text and references."""
@@ -49,10 +57,21 @@ class DecodedExample:
     references: Mapping[str, Any]
     predicted_box: tuple[float, ...] | None = None  # grounding tasks only
     target_box: tuple[float, ...] | None = None
+    frame_boxes: tuple[tuple[float, ...], ...] = ()  # grounding: the region boxes of the frame it names
 
 
 def _box(value) -> tuple[float, ...] | None:
     return None if value is None else tuple(float(v) for v in value)
+
+
+def _frame_boxes(batch: Mapping[str, np.ndarray], i: int, tokens: Sequence[int]) -> tuple[tuple[float, ...], ...]:
+    """The real region boxes of the frame a grounding answer points into (the first frame when
+    it names none)."""
+    frame_tokens = batch["object_frame_tokens"][i]
+    named = [t for t in tokens if t in set(frame_tokens.tolist()) and t != vocabulary.PAD_ID]
+    frame = named[0] if named else frame_tokens[0]
+    real = (frame_tokens == frame) & (batch["visual_token_ids"][i] != vocabulary.PAD_ID)
+    return tuple(_box(box) for box in np.asarray(batch["object_coordinates"][i])[real])
 
 
 def _row_example(batch: Mapping[str, np.ndarray], i: int, tokens: np.ndarray, decode_text: TextDecoder,
@@ -65,6 +84,7 @@ def _row_example(batch: Mapping[str, np.ndarray], i: int, tokens: np.ndarray, de
         objects = (batch["visual_token_ids"][i], batch["object_frame_tokens"][i], batch["object_coordinates"][i])
         boxes["predicted_box"] = _box(metrics.predicted_box(predicted, *objects))
         boxes["target_box"] = _box(references.get("box", metrics.predicted_box(target, *objects)))
+        boxes["frame_boxes"] = _frame_boxes(batch, i, predicted if boxes["predicted_box"] else target)
     return DecodedExample(
         task=task,
         predicted_ids=predicted,
@@ -194,27 +214,77 @@ def _sample_text(e: DecodedExample) -> str:
     return "\n".join(lines)
 
 
-def write_report(report: EvalReport, workdir: str | os.PathLike, *, summary_writer=None) -> dict[str, str]:
-    """Write `eval/<split>_step<N>.json`, `..._samples.txt` and TensorBoard scalars; returns the paths.
+def metrics_table(report: EvalReport) -> str:
+    """The report as a console table: one row per task, its example count and metrics."""
+    if not report.metrics:
+        return f"{report.split}: no examples"
+    width = max(len("task"), *(len(t) for t in report.metrics))
+    lines = [f"{'task':<{width}}  {'examples':>8}  metrics"]
+    for task, values in report.metrics.items():
+        shown = "  ".join(f"{name} {value:.3f}" for name, value in values.items())
+        lines.append(f"{task:<{width}}  {report.counts[task]:>8}  {shown}")
+    return "\n".join(lines)
+
+
+def _svg_boxes(e: DecodedExample, size: int = 160) -> str:
+    """A frame's region boxes (grey), the target box (green) and the predicted one (red, dashed)."""
+    def rect(box, colour, extra=""):
+        x1, y1, x2, y2 = (float(v) * size for v in box)
+        return (f'<rect x="{x1:.1f}" y="{y1:.1f}" width="{x2 - x1:.1f}" height="{y2 - y1:.1f}" fill="none" '
+                f'stroke="{colour}" stroke-width="2" {extra}/>')
+
+    shapes = [rect(b, "#bbb") for b in e.frame_boxes]
+    if e.target_box is not None:
+        shapes.append(rect(e.target_box, "#2a2"))
+    if e.predicted_box is not None:
+        shapes.append(rect(e.predicted_box, "#d22", 'stroke-dasharray="5,3"'))
+    return (f'<svg width="{size}" height="{size}" style="background:#f6f6f6">{"".join(shapes)}</svg>')
+
+
+def samples_html(report: EvalReport) -> str:
+    """The samples as an HTML page; grounding rows draw their boxes (green target, red prediction)."""
+    rows = []
+    for e in report.samples:
+        match = "" if e.task == "visual_grounding" else ("&#10003;" if e.prediction == e.target else "")
+        picture = _svg_boxes(e) if e.task == "visual_grounding" else ""
+        rows.append(f"<tr><td>{html.escape(e.task)}</td><td>{html.escape(e.input_text)}</td>"
+                    f"<td>{html.escape(e.target)}</td><td>{html.escape(e.prediction)} {match}</td><td>{picture}</td></tr>")
+    table = "\n".join(rows) or "<tr><td colspan=5>(no examples)</td></tr>"
+    return (f"<!doctype html><meta charset=utf-8><title>{report.split} step {report.step}</title>"
+            "<style>body{font-family:sans-serif}td{padding:4px 8px;vertical-align:top;border-bottom:1px solid #ddd}</style>"
+            f"<h2>{html.escape(report.split)}, step {report.step}</h2><pre>{html.escape(metrics_table(report))}</pre>"
+            "<table><tr><th>task</th><th>input</th><th>target</th><th>prediction</th><th>boxes</th></tr>"
+            f"{table}</table>")
+
+
+def write_report_files(report: EvalReport, workdir: files.PathLike) -> dict[str, str]:
+    """Write `eval/<split>_step<N>.json` (metrics), `..._samples.txt` and `..._samples.html`."""
+    directory = files.as_path(workdir) / "eval"
+    directory.mkdir(parents=True, exist_ok=True)
+    stem = f"{report.split}_step{report.step if report.step is not None else 'final'}"
+    paths = {"metrics": directory / f"{stem}.json", "samples": directory / f"{stem}_samples.txt",
+             "samples_html": directory / f"{stem}_samples.html"}
+    files.write_atomically(paths["metrics"], json.dumps(report.to_json(), indent=1))
+    samples = "\n\n".join(_sample_text(e) for e in report.samples) or "(no examples)"
+    files.write_atomically(paths["samples"], samples + "\n")
+    files.write_atomically(paths["samples_html"], samples_html(report))
+    return {k: str(v) for k, v in paths.items()}
+
+
+def write_report(report: EvalReport, workdir: files.PathLike, *, summary_writer=None) -> dict[str, str]:
+    """`write_report_files`, and the scalars to TensorBoard; returns the paths.
 
     `summary_writer` is a tensorboardX SummaryWriter to reuse; by default one is opened on
     `<workdir>/tensorboard` for this call.
     """
-    workdir = files.as_path(workdir)
-    directory = workdir / "eval"
-    directory.mkdir(parents=True, exist_ok=True)
-    stem = f"{report.split}_step{report.step if report.step is not None else 'final'}"
-    paths = {"metrics": directory / f"{stem}.json", "samples": directory / f"{stem}_samples.txt"}
-    files.write_text_atomically(paths["metrics"], json.dumps(report.to_json(), indent=1))
-    samples = "\n\n".join(_sample_text(e) for e in report.samples) or "(no examples)"
-    files.write_text_atomically(paths["samples"], samples + "\n")
-    writer = summary_writer or files.tensorboard_writer(workdir / "tensorboard", filename_suffix=".eval")
+    paths = write_report_files(report, workdir)
+    writer = summary_writer or files.tensorboard_writer(files.as_path(workdir) / "tensorboard", filename_suffix=".eval")
     for name, value in report.scalars().items():
         writer.add_scalar(name, value, report.step or 0)
     writer.flush()
     if summary_writer is None:
         writer.close()
-    return {k: str(v) for k, v in paths.items()}
+    return paths
 
 
 class PeriodicEvaluator:

@@ -7,6 +7,7 @@ shards of the checkpoint (orbax coordinates them).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -27,12 +28,13 @@ from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate,
 from emma_jax.model import Emma, init_variables
 from emma_jax.model import params as model_params
 from emma_jax.errors import RunError
-from emma_jax.training import checkpoints, parallel, preemption
+from emma_jax.evaluation import decoding, evaluate
+from emma_jax.training import checkpoints, parallel, preemption, report
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
 from emma_jax.training.metric_writer import MetricWriter
 from emma_jax.training.optimizer import Optimizer, make_optimizer
-from emma_jax.training.pretraining_data import pretraining_datasets
+from emma_jax.training.pretraining_data import pretraining_datasets, run_tokenizer
 from emma_jax.training.run_config import config_changes, model_config, optimizer_config, unsafe_changes, validate
 from emma_jax.training.state import TrainState, create_train_state
 from emma_jax.training.step import eval_step, train_step
@@ -81,9 +83,9 @@ def make_datasets(
     rows = parallel.process_rows(shape.batch_size)
     train = SyntheticBatches(synthetic_examples(d.num_examples, shape, seed=d.seed, **kw), shape, rows)
     val_pool = synthetic_examples(d.num_validation_examples, shape, seed=d.seed + 1, **kw)
-    val = SyntheticBatches(val_pool, shape, rows)
-    num_val = -(-d.num_validation_examples // shape.batch_size)
-    return train, [val.batch(k) for k in range(num_val)]
+    size = shape.batch_size  # each validation example once; the last batch is topped up with filler rows
+    val = [collate(val_pool[k : k + size], shape) for k in range(0, len(val_pool), size)]
+    return train, [{name: array[rows] for name, array in batch.items()} for batch in val]
 
 
 # --- model, state and compiled steps ---------------------------------------------------------
@@ -289,14 +291,53 @@ def check_resumed_config(
         logger.info("resuming with %s %r (was %r)", key, new, old)
 
 
+class StepClock:
+    """Wall time of one start, and the training rate measured after its first (compiling) step
+    with evaluation time left out: what the progress line's steps/s and ETA use."""
+
+    def __init__(self):
+        self.started = time.perf_counter()
+        self.compile_s = 0.0
+        self._first: tuple[float, int] | None = None  # (time, step) when the first step finished
+        self._paused_s = 0.0
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.started
+
+    def first_step_done(self, step: int) -> None:
+        now = time.perf_counter()
+        self.compile_s, self._first = now - self.started, (now, step)
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        begin = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused_s += time.perf_counter() - begin
+
+    def steps_per_s(self, step: int) -> float | None:
+        if self._first is None or step <= self._first[1]:
+            return None
+        return (step - self._first[1]) / max(time.perf_counter() - self._first[0] - self._paused_s, 1e-9)
+
+
 @dataclasses.dataclass
 class TrainResult:
     state: TrainState  # as checkpoints hold it (one copy)
     losses: dict[int, float]  # step (1-based count of updates done) -> training loss
     stopped_by: str | None = None  # the signal that stopped the run early (SIGTERM, SIGINT)
+    start_step: int = 0  # the step this start resumed from (0: a fresh run)
+    wall_s: float = 0.0  # this start in the loop, the last save included
+    compile_s: float = 0.0  # the first step of this start, compilation included
+    checkpoint: str | None = None  # the last complete checkpoint's folder
+
+    @property
+    def step(self) -> int:
+        return int(jax.device_get(self.state.step))
 
 
-def evaluate(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float]:
+def evaluate_loss(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float]:
     """Validation loss (and per task) over `batches`, without dropout."""
     total = None
     for batch in batches:
@@ -307,6 +348,31 @@ def evaluate(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, float
     out = {"val/loss": float(total.loss_sum / max(total.normaliser, 1.0))}
     out.update(task_losses("val/loss", total.task_loss_sum, total.task_count))
     return out
+
+
+def generation_evaluator(
+    config: ml_collections.ConfigDict, setup: Setup, batches: list[Batch], workdir: Any
+) -> Callable[[int, TrainState], dict[str, float]] | None:
+    """`(step, state) -> scalars`: decode the validation batches, score every task and write
+    `eval/validation_step<N>.*`, when `eval.generation` is on (None otherwise). Single-process
+    runs only: a multi-process run warns and leaves it to launch/eval.py."""
+    if not config.eval.generation:
+        return None
+    if jax.process_count() > 1:
+        logger.warning("eval.generation runs in single-process runs only; score this run's checkpoints with launch/eval.py")
+        return None
+    tokenizer = run_tokenizer(config, workdir)
+    decode_text = evaluate.ids_to_text if tokenizer is None else evaluate.tokenizer_text_decoder(tokenizer)
+    decoding_config = decoding.DecodingConfig(max_length=config.data.target_length + 1, num_beams=config.eval.num_beams)
+
+    def run(step: int, state: TrainState) -> dict[str, float]:
+        params = jax.device_get(host_state(setup, state).params)
+        result = evaluate.evaluate(setup.model, params, batches, decoding_config, step=step, decode_text=decode_text,
+                                   samples_per_task=config.eval.samples_per_task)
+        evaluate.write_report_files(result, workdir)
+        return result.scalars()
+
+    return run
 
 
 def train(
@@ -352,17 +418,18 @@ def train(
                 train_data.close()
             checkpointer.close()
             raise
-    step = int(jax.device_get(host_state(setup, state).step))
+    step = start_step = int(jax.device_get(host_state(setup, state).step))
     writer = MetricWriter(workdir, resume_step=step)
     last_saved = restored.step if restored is not None else None
+    generate = generation_evaluator(config, setup, val_batches, workdir)
+    clock = StepClock()
 
     losses: dict[int, float] = {}
     pending: list[tuple[int, dict]] = []
-    timer = (time.perf_counter(), step)
 
     def flush() -> None:
-        """Fetch the pending steps' metrics, stop on a non-finite loss, log the last one."""
-        nonlocal pending, timer
+        """Fetch the pending steps' metrics, stop on a non-finite loss, write and log the last one."""
+        nonlocal pending
         if not pending:
             return
         fetched = jax.device_get([m for _, m in pending])
@@ -379,32 +446,42 @@ def train(
         for s, m in zip(steps, fetched):
             losses[s] = float(m["loss"])
             writer.write(s, {"train/loss": losses[s]})
-        elapsed = time.perf_counter() - timer[0]
-        steps_per_s = (step - timer[1]) / max(elapsed, 1e-9)
         last = fetched[-1]
+        steps_per_s = clock.steps_per_s(step)
+        eta_s = None if steps_per_s is None else (t.num_steps - step) / steps_per_s
         scalars = {
-            "train/loss": float(last["loss"]),
             "train/learning_rate": float(last["learning_rate"]),
             "train/grad_norm": float(last["grad_norm"]),
             "train/param_norm": float(_param_norm(host_state(setup, state).params)),
-            "train/steps_per_s": steps_per_s,
-            "train/examples_per_s": steps_per_s * t.batch_size,
-            "train/tokens": float(last["tokens"]),
-            "train/eta_s": (t.num_steps - step) / max(steps_per_s, 1e-9),
+            "train/target_tokens_per_step": float(np.mean([m["tokens"] for m in fetched])),
         }
+        if steps_per_s is not None:
+            scalars.update({"train/steps_per_s": steps_per_s, "train/examples_per_s": steps_per_s * t.batch_size,
+                            "train/eta_s": eta_s})
         task_sum = sum(np.asarray(m["task_loss_sum"]) for m in fetched)
         task_count = sum(np.asarray(m["task_count"]) for m in fetched)
         scalars.update(task_losses("train/loss", task_sum, task_count))
         writer.write(step, scalars)
-        logger.info("step %d: %s", step, ", ".join(f"{k}={v:.4g}" for k, v in scalars.items()))
-        pending, timer = [], (time.perf_counter(), step)
+        logger.info("%s", report.progress_line(step, t.num_steps, losses[step], scalars["train/learning_rate"],
+                                               steps_per_s, clock.elapsed_s(), eta_s))
+        pending = []
+
+    def plot() -> None:
+        if writer.enabled:
+            report.plot_losses(writer.records(), workdir / report.PLOT_FILE, title=f"{config.model.preset}, {workdir}")
 
     stopped_by = None
     try:
         with preemption.Watch() as watch:
+            if step < t.num_steps:
+                logger.info("step %d: compiling the train step (the first step includes it)", step + 1)
             while step < t.num_steps:
                 state, metrics = setup.step_fn(state, setup.to_device(next(train_data)))
                 step += 1
+                if step == start_step + 1:
+                    jax.block_until_ready(metrics)
+                    clock.first_step_done(step)
+                    logger.info("first step done in %s; training", report.duration(clock.compile_s))
                 pending.append((step, metrics))
                 stopping = watch.reached(step)
                 checkpoint_now = step % t.checkpoint_every == 0 or step == t.num_steps or stopping
@@ -413,9 +490,15 @@ def train(
                 if logged:
                     flush()
                 if evaluated:
-                    writer.write(step, evaluate(setup, state.params, val_batches))
+                    with clock.paused():
+                        writer.write(step, evaluate_loss(setup, state.params, val_batches))
+                        if generate is not None:
+                            logger.info("step %d: decoding the validation split", step)
+                            writer.write(step, generate(step, state))
                 if logged or evaluated:
                     writer.sync()  # this step's line is written before its checkpoint
+                if evaluated:
+                    plot()
                 if checkpoint_now:
                     checkpointer.save(host_state(setup, state), train_data.state(), saved_config)
                     last_saved = step
@@ -427,6 +510,8 @@ def train(
                     break
         flush()
         checkpointer.wait()
+        writer.sync()
+        plot()
         if stopped_by is not None:
             logger.warning("stopped by %s at step %d of %d; checkpoint step %d saved in %s. Run the same command "
                            "again to resume.", stopped_by, step, t.num_steps, step, checkpointer.directory)
@@ -434,4 +519,6 @@ def train(
         train_data.close()
         writer.close()
         checkpointer.close()
-    return TrainResult(host_state(setup, state), losses, stopped_by)
+    checkpoint = None if last_saved is None else str(checkpointer.directory / str(last_saved))
+    return TrainResult(host_state(setup, state), losses, stopped_by, start_step, clock.elapsed_s(),
+                       clock.compile_s, checkpoint)

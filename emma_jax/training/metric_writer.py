@@ -60,7 +60,7 @@ class MetricWriter:
         self._path = workdir / METRICS_FILE
         self._remote = files.is_url(workdir)
         self._lines = [json.dumps(r) for r in records_up_to(read_metrics(self._path), resume_step)]
-        files.write_text_atomically(self._path, "".join(line + "\n" for line in self._lines))
+        files.write_atomically(self._path, "".join(line + "\n" for line in self._lines))
         self._tb = files.tensorboard_writer(  # a unique name: two starts within a second must not share a file
             workdir / "tensorboard", resume_step + 1 if resume_step else None, filename_suffix=f".{uuid.uuid4().hex[:8]}"
         )
@@ -84,6 +84,10 @@ class MetricWriter:
             self._tb.add_scalar(name, value, self._step)
         self._step, self._row = None, {}
 
+    def records(self) -> list[dict[str, Any]]:
+        """Every finished step's scalars, as metrics.jsonl holds them."""
+        return [json.loads(line) for line in self._lines] if self.enabled else []
+
     def sync(self) -> None:
         """Finish the current step's line and make every line visible where the workdir is (a
         bucket: rewrite the file, copy the events). The loop calls it before each checkpoint."""
@@ -92,7 +96,7 @@ class MetricWriter:
         if self._step is not None:
             self._finish_step()
         if self._remote:
-            files.write_text_atomically(self._path, "".join(line + "\n" for line in self._lines))
+            files.write_atomically(self._path, "".join(line + "\n" for line in self._lines))
             self._tb.flush()
 
     def close(self) -> None:

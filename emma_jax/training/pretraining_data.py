@@ -93,6 +93,18 @@ def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: files.PathLik
         return load_tokenizer(local_model, variant)
 
 
+def run_tokenizer(config: ml_collections.ConfigDict, workdir: files.PathLike, variant: str = "base") -> Tokenizer | None:
+    """The tokenizer of a run: `data.tokenizer`, else the one a generated run trained into its
+    workdir; None when neither exists (a run on synthetic token ids)."""
+    if config.data.tokenizer:
+        return load_tokenizer(config.data.tokenizer, variant)
+    generated = files.as_path(workdir) / "tokenizer" / "sentencepiece.model"
+    if not generated.exists():
+        return None
+    with files.local_copy(generated) as local:  # sentencepiece reads a local file
+        return load_tokenizer(local, variant)
+
+
 def _splits(d: ml_collections.ConfigDict):
     """(train, validation) as (records, index) pairs of the configured source."""
     if d.source == "generated":

@@ -74,6 +74,13 @@ def default_config() -> ml_collections.ConfigDict:
         checkpoint_every=50,
         keep_checkpoints=3,
     )
+    c.eval = dict(
+        # At each validation step (train.eval_every) and at the end: decode the validation split
+        # and score every task (emma_jax.evaluation.evaluate), as launch/eval.py does on a checkpoint.
+        generation=False,
+        num_beams=1,
+        samples_per_task=5,  # predictions per task in eval/<split>_step<N>_samples.{txt,html}
+    )
     c.optimizer = dict(
         peak_learning_rate=1e-4,
         schedule_steps=0,  # length of the warm-up + decay schedule; 0: train.num_steps
@@ -116,9 +123,9 @@ def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigD
 
 
 # What a resumed run may change without --allow_config_change: where it runs (the mesh, a device
-# count), the input workers, how long it runs and how often it logs, evaluates and checkpoints
-# (a schedule that follows train.num_steps stretches with it). Prefixes of dotted keys; every
-# other key changes shapes or what a step computes.
+# count), the input workers, how long it runs, how often it logs, evaluates and checkpoints (a
+# schedule that follows train.num_steps stretches with it) and what it evaluates. Prefixes of
+# dotted keys; every other key changes shapes or what a step computes.
 SAFE_TO_CHANGE = (
     "parallel",
     "data.num_workers",
@@ -127,6 +134,7 @@ SAFE_TO_CHANGE = (
     "train.eval_every",
     "train.checkpoint_every",
     "train.keep_checkpoints",
+    "eval",
     "optimizer.schedule_steps",
     "downstream.init_checkpoint",  # read by a fresh run only
 )
@@ -226,6 +234,10 @@ def validate(config: ml_collections.ConfigDict) -> None:
             problems.append(f"downstream.tasks must be some of {DOWNSTREAM_TASK_NAMES}, got {list(config.downstream.tasks)}")
         if config.downstream.max_frames < 1:
             problems.append(f"downstream.max_frames must be positive, got {config.downstream.max_frames}")
+    if config.eval.generation and config.data.source in DOWNSTREAM_SOURCES:
+        problems.append("eval.generation covers the pretraining tasks; score a DTC run with launch/eval.py")
+    if config.eval.num_beams < 1:
+        problems.append(f"eval.num_beams must be at least 1, got {config.eval.num_beams}")
     if config.parallel.mode == "pmap" and config.parallel.model != 1:
         problems.append("parallel.mode='pmap' is data parallel only: parallel.model must be 1")
     try:
