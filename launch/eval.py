@@ -1,9 +1,9 @@
 """Evaluate a checkpoint by generation: `python launch/eval.py --config=configs/tiny.py --checkpoint=DIR`.
 
 DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step unless
---step. Writes `eval/<split>_step<N>.json` (per-task metrics), `eval/<split>_step<N>_samples.txt`
-(predictions beside their inputs) and TensorBoard scalars under --workdir (default: the run's
-workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
+--step. Prints the per-task metrics as a table and writes `eval/<split>_step<N>.json` (the
+metrics), `eval/<split>_step<N>_samples.txt` and `.html` (predictions beside their inputs; the
+HTML draws grounding boxes) and TensorBoard scalars under --workdir (default: the run's workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
 the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
 (a tokenizer path for `load_tokenizer`; default: the run's); without one, ids are shown as `#id`.
 

@@ -222,7 +222,8 @@ def metrics_table(report: EvalReport) -> str:
     lines = [f"{'task':<{width}}  {'examples':>8}  metrics"]
     for task, values in report.metrics.items():
         shown = "  ".join(f"{name} {value:.3f}" for name, value in values.items())
-        lines.append(f"{task:<{width}}  {report.counts[task]:>8}  {shown}")
+        count = report.counts.get(task, "")  # a DTC report also scores each task per mission type
+        lines.append(f"{task:<{width}}  {count:>8}  {shown}")
     return "\n".join(lines)
 
 
