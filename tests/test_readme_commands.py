@@ -26,7 +26,7 @@ LAUNCHERS = ("pretrain", "eval", "convert", "build_dataset", "train_tokenizer", 
 # `python launch/x.py ...` in code blocks (continued by backslashes), or `launch/x.py --flag ...` in backticks.
 COMMAND = re.compile(r"(?:\.venv/bin/)?python (launch/(\w+)\.py(?:[^\n`#\\]|\\\n)*)|`(launch/(\w+)\.py --[^`]*)`")
 FEW_STEPS = ["--config.train.num_steps=2", "--config.train.log_every=1", "--config.train.eval_every=2",
-             "--config.train.checkpoint_every=2"]
+             "--config.train.checkpoint_every=2", "--config.optimizer.warmup_steps=1"]
 SMALL_BATCH = {"configs/pretrain_base.py": 2, "configs/dtc_unified.py": 2}  # emma-base on a CPU
 
 
@@ -126,7 +126,10 @@ def test_every_documented_command_runs_as_written(inputs, tmp_path):
     for source, command in sorted(commands, key=lambda sc: _order(sc[1])):
         argv = concrete(command, source, inputs)
         result = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
-        if result.returncode != 0:
+        if argv[-1] == "--help":  # absl prints the flags and exits 1
+            if "--data_dir" not in result.stdout:
+                failures.append(f"{source}: {' '.join(argv[1:])} printed no flags\n{result.stdout[-500:]}")
+        elif result.returncode != 0:
             failures.append(f"{source}: {' '.join(argv[1:])}\n{result.stderr[-1500:]}")
     assert not failures, "\n\n".join(failures)
 
