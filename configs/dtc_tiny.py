@@ -1,10 +1,11 @@
-"""A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions, about
-six minutes on a 2-core CPU (the model and optimiser of tests/test_downstream_end_to_end.py):
+"""A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions: 1500
+steps of emma-mini, the quick run's model, in about six minutes on a 2-core CPU (measured: 361 s
+with nothing else running, then 18 s for launch/eval.py; docs/downstream.md has its scores):
 
     python launch/pretrain.py --config=configs/dtc_tiny.py --workdir=runs/dtc_tiny
 
 Add `--init_checkpoint=runs/tiny --config.data.tokenizer=runs/tiny/tokenizer/sentencepiece.model`
-to start from the README's tiny pretraining run with its tokenizer (vocabulary resized to the
+to start from the README's quick run (configs/tiny.py) with its tokenizer (vocabulary resized to the
 combined variant). The instructions follow the original's database schema; their frames carry
 a class pattern per object, so routing, actions and grounding can be learnt. The real recipes
 are configs/dtc_modular_cr.py, dtc_modular_action.py and dtc_unified.py.

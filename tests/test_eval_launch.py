@@ -133,7 +133,7 @@ def tiny_run_config():
     return run
 
 
-def test_periodic_evaluator_runs_every_n_steps(tmp_path):
+def test_each_example_is_evaluated_once_and_the_report_files_are_written(tmp_path):
     cfg = get_preset("emma-tiny")
     model = Emma(cfg)
     params = meta.unbox(init_variables(model, jax.random.key(0))["params"])
@@ -143,8 +143,8 @@ def test_periodic_evaluator_runs_every_n_steps(tmp_path):
                                   object_features_dim=cfg.object_features_dim)
     batches = evaluate.batches_from_examples(examples, shape)
     assert [int((b["task_id"] == FILLER_TASK_ID).sum()) for b in batches] == [0, 4]
-    evaluator = evaluate.PeriodicEvaluator(model, batches, decoding.DecodingConfig(max_length=7), tmp_path, 5)
-    assert evaluator(3, params) is None
-    report = evaluator(5, params)
+    report = evaluate.evaluate(model, params, batches, decoding.DecodingConfig(max_length=7), step=5)
     assert report.num_examples == 12
-    assert (tmp_path / "eval" / "validation_step5.json").is_file()
+    paths = evaluate.write_report_files(report, tmp_path)
+    assert sorted(paths) == ["metrics", "samples", "samples_html"]
+    assert json.loads((tmp_path / "eval" / "validation_step5.json").read_text())["num_examples"] == 12

@@ -26,6 +26,10 @@ def test_durations_and_the_progress_line():
     assert len(line) < 100
 
 
+def test_the_overall_train_loss_is_averaged_over_each_log_interval():
+    assert report.train_loss_means(RECORDS) == [(50, 6.5), (100, 2.0)]  # step 101 is not a log step
+
+
 def test_figures_are_the_last_of_each_kind():
     figures = report.Figures.from_records(RECORDS)
     assert figures.train_step == 100  # the last log step (step 101 holds only its own loss)

@@ -3,7 +3,7 @@
 `decode_batches` runs `decoding.generate` over batches of the batch contract and keeps, per real
 row, what the metrics need; `score` applies each task's metric from `metrics`; `write_report`
 puts per-task metrics in JSON and TensorBoard and a readable sample of predictions beside their
-inputs. `PeriodicEvaluator` is the hook a training loop calls every N steps.
+inputs (`write_report_files`, which the training loop's evaluator also calls).
 
 References beyond the batch's `labels` (the ten VQA answers, all captions of an image, a
 grounding box) come in as one mapping per row: {"answers": [...]}, {"captions": [...]},
@@ -17,7 +17,6 @@ import dataclasses
 import html
 import json
 import logging
-import os
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -68,7 +67,8 @@ def _frame_boxes(batch: Mapping[str, np.ndarray], i: int, tokens: Sequence[int])
     """The real region boxes of the frame a grounding answer points into (the first frame when
     it names none)."""
     frame_tokens = batch["object_frame_tokens"][i]
-    named = [t for t in tokens if t in set(frame_tokens.tolist()) and t != vocabulary.PAD_ID]
+    frames = set(frame_tokens.tolist()) - {vocabulary.PAD_ID}
+    named = [t for t in tokens if t in frames]
     frame = named[0] if named else frame_tokens[0]
     real = (frame_tokens == frame) & (batch["visual_token_ids"][i] != vocabulary.PAD_ID)
     return tuple(_box(box) for box in np.asarray(batch["object_coordinates"][i])[real])
@@ -286,25 +286,3 @@ def write_report(report: EvalReport, workdir: files.PathLike, *, summary_writer=
     if summary_writer is None:
         writer.close()
     return paths
-
-
-class PeriodicEvaluator:
-    """`evaluator(step, params)` evaluates and writes every `every_n_steps` steps (else returns None)."""
-
-    def __init__(self, model: Emma, batches: Sequence[Mapping[str, np.ndarray]], config: decoding.DecodingConfig,
-                 workdir: str | os.PathLike, every_n_steps: int, *, split: str = "validation",
-                 decode_text: TextDecoder = ids_to_text, summary_writer=None):
-        if every_n_steps < 1:
-            raise ValueError(f"every_n_steps must be at least 1, got {every_n_steps}")
-        self.model, self.batches, self.config = model, list(batches), config
-        self.workdir, self.every_n_steps, self.split = workdir, every_n_steps, split
-        self.decode_text, self.summary_writer = decode_text, summary_writer
-
-    def __call__(self, step: int, params: Any) -> EvalReport | None:
-        if step % self.every_n_steps:
-            return None
-        report = evaluate(self.model, params, self.batches, self.config, split=self.split, step=step,
-                          decode_text=self.decode_text)
-        write_report(report, self.workdir, summary_writer=self.summary_writer)
-        logger.info("step %d eval: %s", step, json.dumps(report.metrics))
-        return report

@@ -50,6 +50,19 @@ def _last(records: Sequence[Record], prefix: str, marker: str | None = None) -> 
     return None, {}
 
 
+def train_loss_means(records: Sequence[Record]) -> list[tuple[int, float]]:
+    """(log step, mean per-step `train/loss` since the previous log step): the overall curve on
+    the footing of the per-task losses, which log steps hold as interval means."""
+    means, window = [], []
+    for record in records:
+        if "train/loss" in record:
+            window.append(record["train/loss"])
+        if LOG_STEP_KEY in record and window:
+            means.append((record["step"], sum(window) / len(window)))
+            window = []
+    return means
+
+
 @dataclasses.dataclass(frozen=True)
 class Figures:
     """The last figures of a run, per task: train and validation loss, evaluation metrics."""
@@ -72,7 +85,11 @@ class Figures:
                 task, metric = name.split("/", 1)
                 evaluation.setdefault(task, {})[metric] = value
         strip = lambda d: {k.lstrip("/"): v for k, v in d.items()}  # noqa: E731
-        return cls(train_step, strip(train), val_step, strip(val), eval_step, evaluation)
+        train = strip(train)
+        means = train_loss_means(records)
+        if means and means[-1][0] == train_step:
+            train[""] = means[-1][1]
+        return cls(train_step, train, val_step, strip(val), eval_step, evaluation)
 
 
 def _number(value: float | None) -> str:
@@ -115,20 +132,25 @@ def plot_losses(records: Sequence[Record], path: files.PathLike, *, title: str =
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib import ticker
 
     def curves(prefix: str) -> dict[str, tuple[list[int], list[float]]]:
         out: dict[str, tuple[list[int], list[float]]] = {}
         for record in records:
             if prefix.startswith("train") and LOG_STEP_KEY not in record:
-                continue  # the per-step loss between log steps is noise at this scale
+                continue  # per-task train losses are on log steps only
             for key, value in record.items():
-                if key == prefix or key.startswith(prefix + "/"):
+                if key.startswith(prefix + "/") or (key == prefix and not prefix.startswith("train")):
                     name = key[len(prefix) + 1:] or "all"
                     out.setdefault(name, ([], []))[0].append(record["step"])
                     out[name][1].append(value)
         return out
 
-    panels = [("train", curves("train/loss")), ("validation", curves("val/loss"))]
+    train = curves("train/loss")
+    means = train_loss_means(records)
+    if means:
+        train["all"] = ([step for step, _ in means], [mean for _, mean in means])
+    panels = [("train", train), ("validation", curves("val/loss"))]
     if not any(c for _, c in panels):
         return False
     figure, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
@@ -139,6 +161,9 @@ def plot_losses(records: Sequence[Record], path: files.PathLike, *, title: str =
         axis.set_title(f"{name} loss")
         axis.set_xlabel("step")
         axis.set_yscale("log")
+        axis.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+        axis.yaxis.set_major_formatter(ticker.ScalarFormatter())
+        axis.yaxis.set_minor_formatter(ticker.NullFormatter())
         axis.grid(alpha=0.3)
     axes[0].set_ylabel("loss (mean per target token)")
     handles, labels = axes[0].get_legend_handles_labels() if panels[0][1] else axes[1].get_legend_handles_labels()
