@@ -17,7 +17,7 @@ INSTALL_REQUIRES = [
     "array-record>=0.7",  # ArrayRecord files written and read by tensorflow-datasets.
     "importlib_resources>=6",  # tensorflow-datasets needs it when TensorFlow is absent.
     "grain>=0.2.10,<0.3",  # deterministic, checkpointable iteration over ArrayRecord sources.
-    "tokenizers>=0.19",  # the released byte-level BPE vocabulary, encoded exactly.
+    "tokenizers>=0.19,<1",  # the released byte-level BPE vocabulary, encoded exactly (1.0 dropped get_vocab_size).
     "safetensors>=0.4",  # torch-free reading and writing of model.safetensors.
     "tensorboardX>=2.6",  # TensorBoard event files without TensorFlow.
     "pycocoevalcap>=1.2",  # the standard captioning BLEU-4 and CIDEr scorers.
@@ -25,7 +25,7 @@ INSTALL_REQUIRES = [
 ]
 
 EXTRAS_REQUIRE = {
-    "test": ["pytest>=8"],
+    "test": ["pytest>=8", "ruff>=0.6"],  # ruff: tests/test_lint.py checks the code against ruff.toml
     # The converter's .bin / Lightning .ckpt paths; the exact pin avoids a multi-GB download.
     "torch": ["torch==2.13.0"],
     # The viewer for the event files runs write (`tensorboard --logdir=RUN_DIR/tensorboard`).

@@ -15,8 +15,9 @@ from absl import app, flags
 from flax import linen as nn
 
 from emma_jax.configs import get_preset
-from emma_jax.data.batch import ENCODER_INPUT_FIELDS, BatchShape, synthetic_batch
+from emma_jax.data.batch import BatchShape, synthetic_batch
 from emma_jax.model import Emma
+from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _CONFIG = flags.DEFINE_string("config", "emma-small", "preset name")
 _FRAMES = flags.DEFINE_list("frames", ["2", "10", "40"], "frames per example (36 objects each)")

@@ -32,11 +32,10 @@ import os
 import statistics
 import time
 
-from absl import app, flags
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+from absl import app, flags
 from flax.linen import meta
 
 from emma_jax import host_memory, vocabulary

@@ -3,7 +3,8 @@
 DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step unless
 --step. Prints the per-task metrics as a table and writes `eval/<split>_step<N>.json` (the
 metrics), `eval/<split>_step<N>_samples.txt` and `.html` (predictions beside their inputs; the
-HTML draws grounding boxes) and TensorBoard scalars under --workdir (default: the run's workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
+HTML draws grounding boxes) and TensorBoard scalars under --workdir (default: the run's
+workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
 the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
 (a tokenizer path for `load_tokenizer`; default: the run's); without one, ids are shown as `#id`.
 
@@ -66,7 +67,7 @@ def main(argv) -> None:
     params, _, step = checkpoints.load_checkpoint(checkpoint_dir, step=_STEP.value)
     model_cfg = model_config(config)
     # Evaluation parameters come back unscanned with exactly vocab_size rows (load_params).
-    model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype))
+    model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype), attention_impl=config.model.attention_impl)
     check_params(params, model)
 
     log = logging.getLogger("emma_jax.eval")
@@ -102,9 +103,8 @@ def _decoding_config(default_max_length: int, default_beams: int):
 def _downstream_report(config, model, params, run_dir, step: int):
     """CR / AE / VG scores on the run's validation instructions: CR with its forced first tokens,
     AE prompted with the gold past actions (emma_jax.evaluation.downstream)."""
-    from emma_jax.evaluation import decoding
+    from emma_jax.evaluation import decoding, evaluate
     from emma_jax.evaluation import downstream as ev
-    from emma_jax.evaluation import evaluate
     from emma_jax.training.downstream_data import validation_examples
 
     examples, tokenizer, collate_chunk = validation_examples(config, model.config, run_dir)

@@ -7,7 +7,6 @@
 from absl import flags
 
 from emma_jax import cli
-
 from emma_jax.configs import PRESETS, EmmaConfig
 from emma_jax.model.summary import parameter_count
 

@@ -77,7 +77,7 @@ def _summary(result, config) -> str:
     import shlex
 
     from emma_jax import files
-    from emma_jax.training import report
+    from emma_jax.training import pretraining_data, report
     from emma_jax.training.metric_writer import METRICS_FILE, read_metrics
 
     workdir = files.as_path(_WORKDIR.value)
@@ -86,8 +86,10 @@ def _summary(result, config) -> str:
     evaluate = ["python", "launch/eval.py", f"--config={config_file}", f"--checkpoint={workdir}", *overrides]
     convert = ["python", "launch/convert.py", "--direction=to_original", f"--input={workdir}",
                f"--output={workdir / 'original'}"]
-    tokenizer = config.data.tokenizer or (workdir / "tokenizer" / "sentencepiece.model")
-    convert.append(f"--tokenizer={tokenizer}")
+    generated = pretraining_data.generated_tokenizer_path(workdir)
+    tokenizer = config.data.tokenizer or (generated if generated.exists() else None)
+    if tokenizer:
+        convert.append(f"--tokenizer={tokenizer}")
     plot = workdir / report.PLOT_FILE
     head = report.headline(step=result.step, num_steps=config.train.num_steps, start_step=result.start_step,
                            wall_s=result.wall_s, compile_s=result.compile_s, stopped_by=result.stopped_by)

@@ -8,9 +8,7 @@ writes /tmp/emma_sp.model, whose ids 0..356 are EMMA's special tokens; load it w
 
 from absl import flags
 
-from emma_jax import cli
-
-from emma_jax import vocabulary
+from emma_jax import cli, vocabulary
 from emma_jax.data import tokenizer
 
 _INPUT = flags.DEFINE_string("input", None, "Text file, one sentence per line.", required=True)

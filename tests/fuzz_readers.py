@@ -29,8 +29,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
 import pt_files
+
 from emma_jax.convert import torch_formats
 from emma_jax.data.instances import Instance, InvalidInstanceError
 from emma_jax.data.sources import MissingFeaturesError, read_instance_db

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from emma_jax.configs import EmmaConfig
-from emma_jax.data.batch import ENCODER_INPUT_FIELDS
+from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 GOLDEN_CASES = ("emma_small_public", "emma_small_multiframe_public")
 

@@ -7,14 +7,13 @@ import types
 import numpy as np
 import pytest
 import torch
+from test_convert_names import load_golden, random_state_dict
 
 from emma_jax.configs import EMMA_SMALL, EMMA_TINY, EmmaConfig
-from emma_jax.convert import ConversionError, from_torch_state_dict, to_torch_state_dict
-from emma_jax.convert import load_init_checkpoint, original, torch_formats
+from emma_jax.convert import ConversionError, from_torch_state_dict, load_init_checkpoint, original, to_torch_state_dict, torch_formats
 from emma_jax.convert.torch_names import word_embedding_keys
 from emma_jax.convert.vocabulary_resize import resize_state_dict
 from emma_jax.model.params import flatten
-from test_convert_names import load_golden, random_state_dict
 
 
 @pytest.fixture(scope="module")

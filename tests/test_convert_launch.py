@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_convert_names import random_state_dict
 
 from emma_jax.configs import EMMA_TINY
 from emma_jax.convert import from_torch_state_dict, original
 from emma_jax.model.params import flatten
-from test_convert_names import random_state_dict
 
 SCRIPT = Path(__file__).resolve().parents[1] / "launch" / "convert.py"
 

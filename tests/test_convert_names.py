@@ -89,7 +89,9 @@ def test_golden_transforms_place_heads_and_vectors(golden_dir):
     np.testing.assert_array_equal(out_kernel[3], out_weight[:, 3 * dh : 4 * dh].T)
     np.testing.assert_array_equal(params["final_logits_bias"], state["final_logits_bias"][0].astype(np.float32))
     np.testing.assert_array_equal(params["decoder"]["layers_1"]["fc1"]["kernel"], state["emma.decoder.layers.1.fc1.weight"].astype(np.float32).T)
-    np.testing.assert_array_equal(params["scene_embeddings"]["layer_norm"]["scale"], state["emma.scene_embeddings.layer_norm.weight"].astype(np.float32))
+    np.testing.assert_array_equal(
+        params["scene_embeddings"]["layer_norm"]["scale"], state["emma.scene_embeddings.layer_norm.weight"].astype(np.float32)
+    )
 
 
 def test_scanned_and_padded_layout_round_trips():

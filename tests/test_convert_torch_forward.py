@@ -12,14 +12,14 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_convert_names import load_golden
 from torch import nn
 from torch.nn import functional as F
 
 from emma_jax.configs import EmmaConfig
 from emma_jax.convert import expected_tree_shapes, from_torch_state_dict, original, torch_keys
-from emma_jax.model.params import unflatten
 from emma_jax.data.batch import BatchShape, synthetic_batch
-from test_convert_names import load_golden
+from emma_jax.model.params import unflatten
 
 NEG = -1e9
 INPUTS = (

@@ -12,15 +12,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax.linen import meta
 
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.convert import from_torch_state_dict
-from emma_jax.data.batch import ENCODER_INPUT_FIELDS, BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
+from emma_jax.data.batch import BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
 from emma_jax.evaluation import decoding
 from emma_jax.model import Emma, check_params
 from emma_jax.model.emma import init_variables
-from flax.linen import meta
+from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 EOS, PAD, START = vocabulary.EOS_ID, vocabulary.PAD_ID, vocabulary.EOS_ID
 CONFIG = EmmaConfig(

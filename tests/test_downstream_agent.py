@@ -8,6 +8,8 @@ import jax
 import numpy as np
 import pytest
 from flax.linen import meta
+from test_convert_names import random_state_dict
+from test_decoding import CR_PHRASES, full_logits_fn, reference_beam, reference_constrained_beam, start_prefix
 
 from emma_jax import agent
 from emma_jax.configs import EMMA_TINY, get_preset
@@ -16,8 +18,6 @@ from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import load_tokenizer
 from emma_jax.evaluation.downstream import clean, routing_decision, split_actions
 from emma_jax.model import Emma, init_variables
-from test_convert_names import random_state_dict
-from test_decoding import CR_PHRASES, full_logits_fn, reference_beam, reference_constrained_beam, start_prefix
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_downstream_pipeline import ALL_TASKS, DB_DIR, write_features
 
 from emma_jax.convert import load_init_checkpoint
 from emma_jax.data import downstream_pipeline as dp
@@ -20,10 +21,8 @@ from emma_jax.data.batch import FILLER_TASK_ID, task_id
 from emma_jax.data.sources.simbot import read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.training import checkpoints, loop
-from emma_jax.training.downstream_data import generated_split, downstream_datasets
+from emma_jax.training.downstream_data import downstream_datasets, generated_split
 from emma_jax.training.run_config import default_config, model_config
-
-from test_downstream_pipeline import ALL_TASKS, DB_DIR, write_features
 
 STEPS = 4
 TINY = {"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128], "d_model": 32,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pt_files import PREFIX, StorageSpec, TensorSpec, declare_size, members_of, write_pt, zip_bytes
 
 from emma_jax.convert import torch_formats
 from emma_jax.data import tokenizer as tokenizer_lib
@@ -20,7 +21,6 @@ from emma_jax.data.sources.directory import MAX_NPZ_MEMBER_BYTES, read_frame_npz
 from emma_jax.data.sources.simbot import InvalidSimBotInstanceError, ObjectNames, read_instances
 from emma_jax.data.sources.sqlite_rows import MAX_ROW_BYTES, DatabaseFileError, decode_json_row
 from emma_jax.data.sources.torch_pickle import MAX_PICKLE_BYTES
-from pt_files import PREFIX, StorageSpec, TensorSpec, declare_size, members_of, write_pt, zip_bytes
 
 # --------------------------------------------------------------------------- tensor layouts
 

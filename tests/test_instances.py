@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pt_files import write_pt
 
 from emma_jax.data import instances as inst
 from emma_jax.data.sources import (
@@ -23,7 +24,6 @@ from emma_jax.data.sources import (
     write_directory,
 )
 from emma_jax.data.sources.errors import INVALID, MISSING_FEATURES, STRICT
-from pt_files import write_pt
 
 DB = "storage/fixtures/instances.db"
 COCO_FILE = "storage/fixtures/datasets/coco/image_features/000000107885.pt"

@@ -8,10 +8,10 @@ from flax import linen as nn
 
 from emma_jax import configs, vocabulary
 from emma_jax.data.batch import BatchShape, synthetic_batch
-from emma_jax.data.batch import MODEL_INPUT_FIELDS
 from emma_jax.model import Emma
 from emma_jax.model.summary import parameter_count
 from emma_jax.model.validation import validate_inputs
+from emma_jax.model_inputs import MODEL_INPUT_FIELDS
 
 CONFIG = configs.EMMA_TINY
 SHAPE = BatchShape(batch_size=4, num_frames=2, num_objects=6, text_length=7, target_length=5)
@@ -128,10 +128,19 @@ def broken(batch, **changes):
         (lambda b: {"scene_features": b["scene_features"][..., :10]}, "scene_features: expected shape (4, 2, 1024)"),
         (lambda b: {"attention_mask": b["attention_mask"][:, :-1]}, "attention_mask: expected (B, S) = (4, 15)"),
         (lambda b: {"global_attention_mask": b["global_attention_mask"][:, 1:]}, "global_attention_mask: expected shape (4, 15)"),
-        (lambda b: {"global_attention_mask": np.ones_like(b["global_attention_mask"])}, "global_attention_mask: only text tokens (the last 7 positions) may be global, rows [0, 1, 2, 3]"),
-        (lambda b: {"scene_frame_tokens": np.full_like(b["scene_frame_tokens"], 50)}, "scene_frame_tokens: expected frame sentinel ids 105..354 or pad 1, got 50"),
+        (
+            lambda b: {"global_attention_mask": np.ones_like(b["global_attention_mask"])},
+            "global_attention_mask: only text tokens (the last 7 positions) may be global, rows [0, 1, 2, 3]",
+        ),
+        (
+            lambda b: {"scene_frame_tokens": np.full_like(b["scene_frame_tokens"], 50)},
+            "scene_frame_tokens: expected frame sentinel ids 105..354 or pad 1, got 50",
+        ),
         (lambda b: {"object_frame_tokens": np.full_like(b["object_frame_tokens"], 400)}, "object_frame_tokens: expected frame sentinel ids"),
-        (lambda b: {"visual_token_ids": np.full_like(b["visual_token_ids"], 200)}, "visual_token_ids: expected visual sentinel ids 5..104 or pad 1, got 200"),
+        (
+            lambda b: {"visual_token_ids": np.full_like(b["visual_token_ids"], 200)},
+            "visual_token_ids: expected visual sentinel ids 5..104 or pad 1, got 200",
+        ),
         (lambda b: {"language_token_ids": np.full_like(b["language_token_ids"], 99999)}, "language_token_ids: expected token ids in 0..10251"),
         (lambda b: {"decoder_attention_mask": b["decoder_attention_mask"][:, :2]}, "decoder_attention_mask: expected shape (4, 5)"),
         (lambda b: {"attention_mask": np.ones((4, 15, 15), np.int32)}, "decoder_encoder_attention_mask: required with a 3-D attention_mask"),

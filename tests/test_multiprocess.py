@@ -14,9 +14,9 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny_runs import tiny_run_config
 
 from emma_jax.training import checkpoints
-from tiny_runs import tiny_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 4

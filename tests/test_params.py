@@ -1,6 +1,7 @@
 """The parameter tree (emma_jax.model.params): layouts, checks, and vocabulary resizes by token,
 in the training loop's init from another run too."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -10,8 +11,6 @@ from emma_jax.model import Emma, init_variables
 from emma_jax.model import params as model_params
 from emma_jax.training import loop
 from emma_jax.training.run_config import default_config
-
-import jax
 
 SMALL = dict(d_model=16, encoder_ffn_dim=32, decoder_ffn_dim=32)
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny_runs import tiny_run_config
 
 from emma_jax.configs import EMMA_BASE
 from emma_jax.training import checkpoints, loop
-from tiny_runs import tiny_run_config
 from emma_jax.training.run_config import model_config, optimizer_config, validate
 
 REPO = Path(__file__).resolve().parents[1]

@@ -28,6 +28,8 @@ COMMAND = re.compile(r"(?:\.venv/bin/)?python (launch/(\w+)\.py(?:[^\n`#\\]|\\\n
 FEW_STEPS = ["--config.train.num_steps=2", "--config.train.log_every=1", "--config.train.eval_every=2",
              "--config.train.checkpoint_every=2", "--config.optimizer.warmup_steps=1"]
 SMALL_BATCH = {"configs/pretrain_base.py": 2, "configs/dtc_unified.py": 2}  # emma-base on a CPU
+# Runs on the fixture database score two tasks of short texts (its 932 MLM examples would take minutes).
+REAL_DATA_SIZES = ["--config.data.tasks=('captioning','vqa')", "--config.data.text_length=64", "--config.data.target_length=16"]
 
 
 def documented_commands() -> list[tuple[str, str]]:
@@ -78,6 +80,10 @@ def inputs(tmp_path_factory, fixtures_dir) -> dict[str, str]:
         "--data_dir=DIR --source=directory": f"--data_dir={root}/built/directory --source=directory",
         "--num_synthetic=512": "--num_synthetic=16",
         "--train=PATH/instances.db": f"--train={fixtures_dir / 'storage' / 'fixtures' / 'instances.db'}",
+        "--train=MY_DATA/train.db": f"--train={fixtures_dir / 'storage' / 'fixtures' / 'instances.db'}",
+        "--validation=MY_DATA/valid.db": f"--validation={fixtures_dir / 'storage' / 'fixtures' / 'instances.db'}",
+        "--features_root=MY_DATA": f"--features_root={fixtures_dir}",
+        "--tokenizer=heriot-watt/emma-small": f"--tokenizer={fixtures_dir / 'heriot-watt' / 'emma-small'}",
         "--features_root=PATH": f"--features_root={fixtures_dir}",
         "--train=ROOT": f"--train={root / 'directory'}",
         "--workdir=DIR": f"--workdir={root}/runs/base",
@@ -110,6 +116,8 @@ def concrete(command: str, source: str, inputs: dict[str, str]) -> list[str]:
     if argv[0] == "launch/pretrain.py":
         config = next(a.split("=", 1)[1] for a in argv if a.startswith("--config="))
         argv += FEW_STEPS + ([f"--config.train.batch_size={SMALL_BATCH[config]}"] if config in SMALL_BATCH else [])
+    if "runs/real_data" in command and argv[0] in ("launch/pretrain.py", "launch/eval.py"):
+        argv += REAL_DATA_SIZES
     return [sys.executable, *argv]
 
 
@@ -137,9 +145,9 @@ def test_every_documented_command_runs_as_written(inputs, tmp_path):
 def _order(command: str) -> int:
     """Producers before consumers: datasets and runs before what reads them."""
     steps = [("build_dataset", ""), ("train_tokenizer", ""), ("param_count", ""), ("pretrain", "configs/tiny.py"),
-             ("pretrain", "pretrain_base"), ("eval", "configs/tiny.py"), ("pretrain", "dtc_tiny.py --workdir=runs/dtc_tiny "),
-             ("pretrain", "dtc_tiny"), ("eval", "dtc_tiny"), ("pretrain", "dtc_unified"), ("convert", "to_original"),
-             ("convert", "from_original")]
+             ("pretrain", "pretrain_base"), ("eval", "configs/tiny.py"), ("eval", "pretrain_base"),
+             ("pretrain", "dtc_tiny.py --workdir=runs/dtc_tiny "), ("pretrain", "dtc_tiny"), ("eval", "dtc_tiny"),
+             ("pretrain", "dtc_unified"), ("convert", "to_original"), ("convert", "from_original")]
     launcher = re.match(r"launch/(\w+)\.py", command).group(1)
     for rank, (name, marker) in enumerate(steps):
         if launcher == name and marker in command + " ":

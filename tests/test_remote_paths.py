@@ -113,12 +113,11 @@ def test_the_workdir_flag_reaches_orbax_unchanged(fake_bucket, monkeypatch):
 
 def test_the_converter_writes_to_and_reads_from_a_bucket(fake_bucket):
     pytest.importorskip("torch")
+    import flax.linen as nn
     import jax
 
     from emma_jax.configs import EMMA_TINY
     from emma_jax.convert import original
-    import flax.linen as nn
-
     from emma_jax.model import Emma, init_variables
 
     variables = jax.tree.map(np.asarray, nn.meta.unbox(init_variables(Emma(EMMA_TINY), jax.random.PRNGKey(0))))

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tiny_runs import tiny_run_config
 
 from emma_jax.training import checkpoints, loop
-from tiny_runs import tiny_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 N, EVERY = 12, 3

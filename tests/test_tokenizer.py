@@ -300,9 +300,10 @@ def test_converter_hand_over_keeps_every_token_at_its_checkpoint_row(sp_model, t
     the exported tokenizer files, loaded as the original loads them and extended by the combined
     policy's tokens, give every token the id of its row in combined.ckpt, and decode round-trips."""
     torch = pytest.importorskip("torch")
+    from test_convert_names import random_state_dict
+
     from emma_jax.configs import EMMA_TINY
     from emma_jax.convert import from_torch_state_dict, original
-    from test_convert_names import random_state_dict
 
     config = EMMA_TINY.with_vocabulary("combined")
     variables = from_torch_state_dict(random_state_dict(config, seed=3), config)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from golden_utils import load_golden
 
 from emma_jax import vocabulary
 from emma_jax.convert import from_torch_state_dict
@@ -16,7 +17,6 @@ from emma_jax.training.losses import sequence_loss_terms
 from emma_jax.training.optimizer import OptimizerConfig, decay_mask, make_optimizer
 from emma_jax.training.state import create_train_state, model_inputs
 from emma_jax.training.step import train_step
-from golden_utils import load_golden
 
 STEPS, LEARNING_RATE = 20, 1e-4
 B1, B2, EPS, WEIGHT_DECAY, MAX_NORM = 0.9, 0.999, 1e-8, 0.01, 1.0

@@ -65,20 +65,6 @@ DOWNSTREAM_TASK_NAMES: tuple[str, ...] = (
 TASK_NAMES: tuple[str, ...] = PRETRAINING_TASK_NAMES + DOWNSTREAM_TASK_NAMES
 
 FLOAT_FIELDS = ("scene_features", "scene_coordinates", "object_features", "object_coordinates")
-ENCODER_INPUT_FIELDS = (
-    "scene_features",
-    "scene_coordinates",
-    "scene_frame_tokens",
-    "object_features",
-    "object_coordinates",
-    "object_frame_tokens",
-    "visual_token_ids",
-    "language_token_ids",
-    "attention_mask",
-    "global_attention_mask",
-)
-DECODER_INPUT_FIELDS = ("decoder_input_ids", "decoder_attention_mask", "decoder_encoder_attention_mask")
-MODEL_INPUT_FIELDS = ENCODER_INPUT_FIELDS + DECODER_INPUT_FIELDS
 
 
 def task_id(name: str) -> int:

@@ -34,9 +34,9 @@ import numpy as np
 from flax.linen import meta
 
 from emma_jax import vocabulary
-from emma_jax.data.batch import ENCODER_INPUT_FIELDS
 from emma_jax.model import Emma
 from emma_jax.model.params import with_kernel_layout
+from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _NEG_INF = -jnp.inf
 _INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)

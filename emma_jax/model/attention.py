@@ -5,7 +5,8 @@ banded Longformer result: a non-global query attends (local q/k/v) to keys insid
 that its mask allows and are not global, plus every global key at any distance; a global (text)
 query attends with its own q/k/v projections. `longformer_attention` is the one entry point;
 `impl="dense"` scores every pair (O(S²)), `impl="banded"` only the window and the global
-columns (O(S·(window + G))), with the same result.
+columns (O(S·(window + G))), with the same result; `"auto"` (`resolve_impl`) picks one by the
+encoder length.
 """
 
 from __future__ import annotations
@@ -17,6 +18,22 @@ import jax.numpy as jnp
 
 MASK_VALUE = -1e9  # finite, so fully masked rows stay finite (exp underflows to exactly 0)
 ATTENTION_IMPLS = ("dense", "banded")
+ATTENTION_CHOICES = ATTENTION_IMPLS + ("auto",)
+# "auto" runs banded from this encoder length on: the train-step crossover `launch/benchmark.py
+# --attention_impls=dense,banded --frames=...` measured (docs/benchmarks.md): dense was 8% faster
+# at 336 tokens, banded 7% faster at 632 and 1.4x at 1224.
+BANDED_FROM_LENGTH = 512
+
+
+def resolve_impl(impl: str, length: int, windows: tuple[int, ...], *, scanned: bool) -> str:
+    """The implementation to run for an encoder sequence of `length` tokens: `impl` itself unless
+    it is "auto", which picks banded from BANDED_FROM_LENGTH tokens on (and, for scanned layers,
+    only when they share one window, which banded needs static)."""
+    if impl not in ATTENTION_CHOICES:
+        raise ValueError(f"unknown attention impl {impl!r}; expected one of {ATTENTION_CHOICES}")
+    if impl != "auto":
+        return impl
+    return "banded" if length >= BANDED_FROM_LENGTH and not (scanned and len(set(windows)) > 1) else "dense"
 
 
 class EncoderMasks(NamedTuple):

@@ -78,7 +78,7 @@ class Emma(nn.Module):
     scan_layers: bool = False
     remat: bool = False
     vocab_pad_multiple: int = 1
-    attention_impl: str = "dense"  # or "banded": O(S·window) encoder attention, same result
+    attention_impl: str = "dense"  # "banded": O(S·window) encoder attention, same result; "auto": by length
     kernel_layout: str = "in_out"  # or "out_in", torch's (out, in), for decoding: `params.with_kernel_layout`
 
     def setup(self):

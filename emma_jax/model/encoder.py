@@ -58,7 +58,7 @@ class EncoderLayer(nn.Module):
     deterministic: bool
     text_length: int
     attention_impl: str = "dense"
-    static_window: int | None = None  # overrides the scanned per-layer window (banded needs it static)
+    static_window: int | None = None  # overrides the `attention_window` argument (banded needs it static)
     kernel_layout: str = "in_out"
 
     @nn.compact
@@ -132,15 +132,16 @@ class Encoder(nn.Module):
         x = dropout(layernorm_embedding(x))
 
         masks = attention.encoder_masks(attention_mask, global_attention_mask)
+        impl = attention.resolve_impl(self.attention_impl, x.shape[1], cfg.attention_window, scanned=self.scan_layers)
         layer_kw = dict(
             deterministic=deterministic,
-            attention_impl=self.attention_impl,
+            attention_impl=impl,
             text_length=text_length,
             kernel_layout=self.kernel_layout,
             **kw,
         )
         if self.scan_layers:
-            layer_kw["static_window"] = self._static_scan_window()
+            layer_kw["static_window"] = self._static_scan_window(impl)
             layer_cls = nn.remat(_ScanEncoderLayer) if self.remat else _ScanEncoderLayer
             stack = nn.scan(
                 layer_cls,
@@ -158,13 +159,14 @@ class Encoder(nn.Module):
         layer_cls = nn.remat(EncoderLayer) if self.remat else EncoderLayer
         hidden = [x]
         for i, window in enumerate(cfg.attention_window):
-            x = layer_cls(cfg, name=f"layers_{i}", **layer_kw)(x, masks, example_ids, window)
+            # The window as an attribute stays a Python int under nn.remat, which traces call arguments.
+            x = layer_cls(cfg, name=f"layers_{i}", static_window=window, **layer_kw)(x, masks, example_ids, window)
             hidden.append(x)
         return x, (jnp.stack(hidden) if output_hidden_states else None)
 
-    def _static_scan_window(self) -> int | None:
+    def _static_scan_window(self, impl: str) -> int | None:
         """Banded attention needs a static window; scanned layers then share one."""
-        if self.attention_impl == "dense":
+        if impl == "dense":
             return None
         if len(set(self.config.attention_window)) != 1:
             raise ValueError(

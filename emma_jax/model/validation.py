@@ -13,7 +13,8 @@ import numpy as np
 
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
-from emma_jax.data.batch import ENCODER_INPUT_FIELDS
+from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
+
 
 def _check_shape(problems: list[str], name: str, array: np.ndarray, expected: tuple) -> None:
     if array.shape != expected:
@@ -70,7 +71,8 @@ def validate_inputs(config: EmmaConfig, inputs: Mapping[str, Any]) -> None:
         problems.append(f"language_token_ids: at most {config.max_encoder_position_embeddings} tokens, got {l}")
 
     pad = vocabulary.PAD_ID
-    frame_desc = f"frame sentinel ids {vocabulary.FIRST_FRAME_TOKEN_ID}..{vocabulary.FIRST_FRAME_TOKEN_ID + vocabulary.NUM_FRAME_TOKENS - 1} or pad {pad}"
+    last_frame_id = vocabulary.FIRST_FRAME_TOKEN_ID + vocabulary.NUM_FRAME_TOKENS - 1
+    frame_desc = f"frame sentinel ids {vocabulary.FIRST_FRAME_TOKEN_ID}..{last_frame_id} or pad {pad}"
     for name in ("scene_frame_tokens", "object_frame_tokens"):
         ids = arrays[name]
         allowed = _in_range(ids, vocabulary.FIRST_FRAME_TOKEN_ID, vocabulary.NUM_FRAME_TOKENS) | (ids == pad)

@@ -25,13 +25,13 @@ import optax
 from emma_jax import files, vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
-from emma_jax.model import Emma, init_variables
-from emma_jax.model import params as model_params
 from emma_jax.errors import RunError
 from emma_jax.evaluation import decoding, evaluate
+from emma_jax.model import Emma, init_variables
+from emma_jax.model import params as model_params
 from emma_jax.training import checkpoints, parallel, preemption, report
-from emma_jax.training.losses import LossTerms
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
+from emma_jax.training.losses import LossTerms
 from emma_jax.training.metric_writer import MetricWriter
 from emma_jax.training.optimizer import Optimizer, make_optimizer
 from emma_jax.training.pretraining_data import pretraining_datasets, run_tokenizer
@@ -100,6 +100,7 @@ def build_model(config: ml_collections.ConfigDict) -> tuple[Emma, EmmaConfig]:
         param_dtype=jnp.dtype(m.param_dtype),
         scan_layers=m.scan_layers,
         remat=m.remat,
+        attention_impl=m.attention_impl,
         vocab_pad_multiple=m.vocab_pad_multiple,
     )
     return model, cfg

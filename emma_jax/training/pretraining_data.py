@@ -27,7 +27,7 @@ from emma_jax.data import pipeline as pl
 from emma_jax.data import synthetic, tfds_builder
 from emma_jax.data.batch import BatchShape
 from emma_jax.data.tasks.pretraining import TEMPLATES, LengthLimits
-from emma_jax.data.tokenizer import Tokenizer, load_tokenizer, train_sentencepiece
+from emma_jax.data.tokenizer import SENTENCEPIECE_FILE, Tokenizer, load_tokenizer, train_sentencepiece
 
 logger = logging.getLogger(__name__)
 GENERATED_TOKENIZER_PIECES = 600  # enough for the generated word list; ids stay below any EMMA vocabulary
@@ -67,6 +67,11 @@ def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[
     return [line for line in lines if line.strip()]
 
 
+def generated_tokenizer_path(workdir: files.PathLike) -> epath.Path:
+    """Where a run on generated text keeps the sentencepiece model it trained."""
+    return files.as_path(workdir) / "tokenizer" / SENTENCEPIECE_FILE
+
+
 def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: files.PathLike, variant: str = "base") -> Tokenizer:
     """A sentencepiece model trained on `lines()` into `<workdir>/tokenizer` (deterministic, one
     thread), or the one already there (then `lines` is not called). The workdir may be remote:
@@ -75,7 +80,7 @@ def workdir_tokenizer(lines: Callable[[], Sequence[str]], workdir: files.PathLik
     Every process of a multi-host run trains the same model and moves its own copy into place
     atomically, so none reads a half-written file.
     """
-    model = files.as_path(workdir) / "tokenizer" / "sentencepiece.model"
+    model = generated_tokenizer_path(workdir)
     with tempfile.TemporaryDirectory() as local:
         local_model = Path(local) / model.name
         if model.exists():
@@ -98,7 +103,7 @@ def run_tokenizer(config: ml_collections.ConfigDict, workdir: files.PathLike, va
     workdir; None when neither exists (a run on synthetic token ids)."""
     if config.data.tokenizer:
         return load_tokenizer(config.data.tokenizer, variant)
-    generated = files.as_path(workdir) / "tokenizer" / "sentencepiece.model"
+    generated = generated_tokenizer_path(workdir)
     if not generated.exists():
         return None
     with files.local_copy(generated) as local:  # sentencepiece reads a local file

@@ -15,6 +15,7 @@ import ml_collections
 from emma_jax.configs import EmmaConfig, get_preset
 from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
+from emma_jax.model.attention import ATTENTION_CHOICES
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
 from emma_jax.training.optimizer import DECAY_MASKS, SCHEDULES, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
@@ -35,7 +36,8 @@ def default_config() -> ml_collections.ConfigDict:
         dtype="float32",  # compute dtype
         param_dtype="float32",
         scan_layers=False,
-        remat=False,
+        remat=False,  # recompute each layer's activations in the backward pass (less memory, more time)
+        attention_impl="auto",  # encoder attention: "dense", "banded" (O(S·window)) or "auto" (by length)
         vocab_pad_multiple=1,  # round the vocabulary up so a sharded vocab axis divides
     )
     c.data = dict(
@@ -128,6 +130,8 @@ def dtc_config(preset: str, recipe: str, **downstream) -> ml_collections.ConfigD
 # dotted keys; every other key changes shapes or what a step computes.
 SAFE_TO_CHANGE = (
     "parallel",
+    "model.attention_impl",  # the same attention, computed another way
+    "model.remat",  # the same gradients, recomputed
     "data.num_workers",
     "train.num_steps",
     "train.log_every",
@@ -219,6 +223,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         "data.mixing": (config.data.mixing, MIXING),
         "model.dtype": (config.model.dtype, DTYPES),
         "model.param_dtype": (config.model.param_dtype, DTYPES),
+        "model.attention_impl": (config.model.attention_impl, ATTENTION_CHOICES),
     }
     for name, (value, allowed) in choices.items():
         if value not in allowed:

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from emma_jax.data.batch import MODEL_INPUT_FIELDS
+from emma_jax.model_inputs import MODEL_INPUT_FIELDS
 
 Params = Any
 

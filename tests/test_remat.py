@@ -1,0 +1,54 @@
+"""Rematerialisation changes memory and time, never the loss or the gradients (float32), with
+dropout on, scanned and unscanned, dense and banded attention (whose window must stay static
+under remat), and the run config's `model.remat` reaches the model."""
+
+import jax
+import numpy as np
+import pytest
+
+from emma_jax.data.batch import BatchShape, synthetic_batch
+from emma_jax.model import Emma
+from emma_jax.training import loop
+from emma_jax.training.run_config import default_config
+from emma_jax.training.state import init_params
+from emma_jax.training.step import microbatch_grads
+
+SHAPE = BatchShape(4, 2, 8, 7, 5)
+
+
+def small_config(scan_layers: bool, remat: bool, attention_impl: str):
+    config = default_config()
+    config.model.preset = "emma-tiny"
+    config.model.overrides = {"encoder_layers": 2, "decoder_layers": 2, "attention_window": [16, 16], "dropout": 0.1}
+    config.model.scan_layers = scan_layers
+    config.model.remat = remat
+    config.model.attention_impl = attention_impl
+    return config
+
+
+def loss_and_grads(model: Emma, params, batch):
+    grads, terms = jax.jit(
+        lambda p: microbatch_grads(model, p, batch, jax.random.PRNGKey(7), 0, label_smoothing=0.0, grad_accum_steps=2)
+    )(params)
+    return float(terms.loss_sum), grads
+
+
+@pytest.mark.parametrize("attention_impl", ["dense", "banded"])
+@pytest.mark.parametrize("scan_layers", [False, True], ids=["unscanned", "scanned"])
+def test_remat_gives_the_same_loss_and_gradients(scan_layers, attention_impl):
+    plain, _ = loop.build_model(small_config(scan_layers, remat=False, attention_impl=attention_impl))
+    rematted, _ = loop.build_model(small_config(scan_layers, remat=True, attention_impl=attention_impl))
+    assert rematted.remat and not plain.remat
+    batch = synthetic_batch(SHAPE, vocab_size=plain.config.vocab_size, seed=1)
+    params = init_params(plain, batch, jax.random.PRNGKey(0))
+    loss, grads = loss_and_grads(plain, params, batch)
+    loss_remat, grads_remat = loss_and_grads(rematted, params, batch)
+    assert np.isfinite(loss) and loss > 0
+    np.testing.assert_allclose(loss_remat, loss, rtol=1e-6)
+    flat, flat_remat = jax.tree.leaves(grads), jax.tree.leaves(grads_remat)
+    assert len(flat) == len(flat_remat)
+    for g, g_remat in zip(flat, flat_remat):
+        np.testing.assert_allclose(np.asarray(g_remat), np.asarray(g), rtol=0, atol=1e-6)
+    # Dropout is on: another dropout key changes the loss, so equal losses mean equal masks.
+    other = jax.jit(lambda p: microbatch_grads(plain, p, batch, jax.random.PRNGKey(8), 0, label_smoothing=0.0, grad_accum_steps=2))
+    assert abs(float(other(params)[1].loss_sum) - loss) > 1e-4
