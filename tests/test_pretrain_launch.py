@@ -124,6 +124,19 @@ def test_config_files_validate_and_the_paper_recipe_is_the_papers():
             assert (opt.b1, opt.b2, opt.eps, opt.weight_decay, opt.clip_norm, opt.decay_mask) == (0.9, 0.999, 1e-8, 0.01, 1.0, "original")
 
 
+def test_lengths_beyond_the_models_positions_are_refused():
+    config = _load_config(REPO / "configs" / "pretrain_base.py")
+    config.model.preset = "emma-tiny"  # 32 decoder positions; the recipe's targets are 128 tokens
+    with pytest.raises(ValueError, match=r"data.target_length 128 exceeds the model's 32 decoder positions \(emma-tiny\)"):
+        validate(config)
+    config.data.target_length = 32
+    validate(config)
+    dtc = _load_config(REPO / "configs" / "dtc_unified.py")
+    dtc.model.preset = "emma-tiny-combined"
+    with pytest.raises(ValueError, match=r"downstream.max_target_tokens 128 exceeds the model's 32 decoder positions"):
+        validate(dtc)
+
+
 @pytest.mark.slow
 def test_finetune_from_a_pretraining_run_into_a_larger_vocabulary(config_file, tmp_path):
     """--init_checkpoint: the 10252 rows are copied into the action vocabulary (10253); the new row

@@ -54,7 +54,7 @@ def test_fixture_data_builds_trains_evaluates_and_converts(fixtures_dir, tmp_pat
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     losses = [r["train/loss"] for r in records if "train/loss" in r]
     assert len(losses) == 3 and all(math.isfinite(x) and x > 0 for x in losses), losses
-    assert any(math.isfinite(r.get("validation/loss", math.nan)) for r in records)
+    assert any(math.isfinite(r.get("val/loss", math.nan)) for r in records), records[-1]
     assert (run / "checkpoints" / "3").is_dir()
 
     evaluated = launch("eval", *RUN, f"--checkpoint={run}", *data_flags, f"--config.data.tasks={EVAL_TASKS!r}")

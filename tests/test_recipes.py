@@ -2,10 +2,10 @@
 
 `configs/pretrain_base.py` (bf16, scan + remat, FSDP, 1- and 4-frame buckets) and the DTC
 recipes (`configs/dtc_*.py`) change only sizes here: emma-tiny of the same vocabulary variant,
-batch 8, 4 steps, shorter text. Each trains on the 8 fake CPU devices from real inputs (an
+batch 8, 4 steps, texts and targets that fit emma-tiny's 32 decoder positions. Each trains on the 8 fake CPU devices from real inputs (an
 ArrayRecord dataset `launch/build_dataset.py` wrote from the fixture instance DB and VinVL
-features; the fixture SimBot databases with frame features generated at the original's shapes),
-checkpoints at step 2, and resumes on a 4 x 2 mesh: steps 3 and 4 must give the losses of the
+features; the fixture SimBot databases with frame features generated at the original's shapes,
+in one 16-frame bucket), checkpoints at step 2, and resumes on a 4 x 2 mesh: steps 3 and 4 must give the losses of the
 uninterrupted run.
 """
 
@@ -47,7 +47,8 @@ def pretraining_dataset(fixtures_dir, tmp_path_factory) -> Path:
     data_dir = tmp_path_factory.mktemp("built")
     result = subprocess.run(
         [sys.executable, "launch/build_dataset.py", f"--data_dir={data_dir}", "--source=instance_db",
-         f"--train={fixtures_dir / 'storage/fixtures/instances.db'}", f"--features_root={fixtures_dir}"],
+         f"--train={fixtures_dir / 'storage/fixtures/instances.db'}", f"--validation={fixtures_dir / 'storage/fixtures/instances.db'}",
+         f"--features_root={fixtures_dir}"],
         cwd=REPO, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
@@ -89,7 +90,8 @@ def straight_and_resumed(config, tmp_path: Path) -> tuple[dict[int, float], dict
 def test_the_pretraining_recipe_trains_and_resumes_on_another_mesh(pretraining_dataset, fixtures_dir, tmp_path, dtype, rtol):
     config = recipe("pretrain_base", dtype=dtype)
     assert (config.model.scan_layers, config.model.remat, config.parallel.rules) == (True, True, "fsdp")
-    config.data.update(dir=str(pretraining_dataset), tokenizer=str(fixtures_dir / "heriot-watt/emma-base"), text_length=128)
+    config.data.update(dir=str(pretraining_dataset), tokenizer=str(fixtures_dir / "heriot-watt/emma-base"), text_length=128,
+                       target_length=32)  # emma-tiny's decoder positions
     straight, resumed = straight_and_resumed(config, tmp_path)
     assert sorted(straight) == list(range(1, STEPS + 1)) and sorted(resumed) == [3, 4]
     assert all(0 < loss < 20 for loss in straight.values()), straight
@@ -101,7 +103,9 @@ def test_the_pretraining_recipe_trains_and_resumes_on_another_mesh(pretraining_d
 @pytest.mark.parametrize("name", ["dtc_unified", "dtc_modular_action", "dtc_modular_cr"])
 def test_the_dtc_recipes_train_and_resume_on_another_mesh(simbot_inputs, fixtures_dir, tmp_path, name):
     config = recipe(name)
-    config.downstream.update(simbot_inputs)
+    # One 16-frame bucket (every batch of a long trajectory's shape, banded under auto); targets
+    # that fit emma-tiny's decoder positions.
+    config.downstream.update(simbot_inputs, max_frames=16, bucket_frames=(16,), max_target_tokens=32)
     config.data.tokenizer = str(fixtures_dir / "heriot-watt/emma-base")
     straight, resumed = straight_and_resumed(config, tmp_path)
     for step in (3, 4):

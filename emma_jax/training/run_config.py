@@ -210,6 +210,23 @@ def optimizer_config(config: ml_collections.ConfigDict, vocab_size: int) -> Opti
     )
 
 
+def _length_problems(config: ml_collections.ConfigDict, model: EmmaConfig) -> list[str]:
+    """Text and target lengths the model's position tables cannot hold."""
+    if config.data.source in DOWNSTREAM_SOURCES:
+        text, target = "downstream.max_text_tokens", "downstream.max_target_tokens"
+        lengths = {text: config.downstream.max_text_tokens, target: config.downstream.max_target_tokens}
+    else:
+        text, target = "data.text_length", "data.target_length"
+        lengths = {text: config.data.text_length, target: config.data.target_length}
+    limits = {text: model.max_encoder_position_embeddings, target: model.max_decoder_position_embeddings}
+    return [
+        f"{key} {lengths[key]} exceeds the model's {limits[key]} {'encoder' if key == text else 'decoder'} positions "
+        f"({config.model.preset})"
+        for key in (text, target)
+        if lengths[key] is not None and lengths[key] > limits[key]
+    ]
+
+
 def validate(config: ml_collections.ConfigDict) -> None:
     """Raise ValueError naming every problem: unknown keys, bad choices, impossible sizes."""
     problems = [f"unknown config key {k!r}" for k in _unknown_keys(config, default_config())]
@@ -246,9 +263,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if config.parallel.mode == "pmap" and config.parallel.model != 1:
         problems.append("parallel.mode='pmap' is data parallel only: parallel.model must be 1")
     try:
-        model_config(config)
+        model = model_config(config)
         optimizer_config(config, vocab_size=1)
     except ValueError as error:
         problems.append(str(error))
+    else:
+        problems += _length_problems(config, model)
     if problems:
         raise ValueError("invalid run config: " + "; ".join(problems))
