@@ -26,11 +26,14 @@ def small_config(scan_layers: bool, remat: bool, attention_impl: str):
     return config
 
 
-def loss_and_grads(model: Emma, params, batch):
-    grads, terms = jax.jit(
-        lambda p: microbatch_grads(model, p, batch, jax.random.PRNGKey(7), 0, label_smoothing=0.0, grad_accum_steps=2)
-    )(params)
-    return float(terms.loss_sum), grads
+def loss_and_grads_fn(model: Emma, batch):
+    """jit(params, dropout key) -> (loss sum, gradients) of the train step's micro-batch gradient."""
+
+    def run(params, key):
+        grads, terms = microbatch_grads(model, params, batch, key, 0, label_smoothing=0.0, grad_accum_steps=1)
+        return terms.loss_sum, grads
+
+    return jax.jit(run)
 
 
 @pytest.mark.parametrize("attention_impl", ["dense", "banded"])
@@ -41,14 +44,14 @@ def test_remat_gives_the_same_loss_and_gradients(scan_layers, attention_impl):
     assert rematted.remat and not plain.remat
     batch = synthetic_batch(SHAPE, vocab_size=plain.config.vocab_size, seed=1)
     params = init_params(plain, batch, jax.random.PRNGKey(0))
-    loss, grads = loss_and_grads(plain, params, batch)
-    loss_remat, grads_remat = loss_and_grads(rematted, params, batch)
+    plain_fn, remat_fn = loss_and_grads_fn(plain, batch), loss_and_grads_fn(rematted, batch)
+    loss, grads = plain_fn(params, jax.random.PRNGKey(7))
+    loss_remat, grads_remat = remat_fn(params, jax.random.PRNGKey(7))
     assert np.isfinite(loss) and loss > 0
-    np.testing.assert_allclose(loss_remat, loss, rtol=1e-6)
+    np.testing.assert_allclose(float(loss_remat), float(loss), rtol=1e-6)
     flat, flat_remat = jax.tree.leaves(grads), jax.tree.leaves(grads_remat)
     assert len(flat) == len(flat_remat)
     for g, g_remat in zip(flat, flat_remat):
         np.testing.assert_allclose(np.asarray(g_remat), np.asarray(g), rtol=0, atol=1e-6)
     # Dropout is on: another dropout key changes the loss, so equal losses mean equal masks.
-    other = jax.jit(lambda p: microbatch_grads(plain, p, batch, jax.random.PRNGKey(8), 0, label_smoothing=0.0, grad_accum_steps=2))
-    assert abs(float(other(params)[1].loss_sum) - loss) > 1e-4
+    assert abs(float(plain_fn(params, jax.random.PRNGKey(8))[0]) - float(loss)) > 1e-4
