@@ -12,7 +12,9 @@ allocator's peak on accelerators) and its page faults per step are its own. Util
 step's FLOPs (XLA cost analysis) per second / the best matmul FLOP rate measured in the same
 run; "temp" = the compiled step's temporary buffers (XLA memory analysis: activations kept for
 the backward pass and scratch), what remat trades for recomputation. On a GPU or TPU whose peak
-is known (DEVICE_PEAK_TFLOPS), "mfu" is the step's FLOP rate against that peak.
+is known (DEVICE_PEAK_TFLOPS), "mfu" is the step's FLOP rate against that peak. Both count the
+compiled step's FLOPs, remat's recomputation included; with --scan_layers XLA's cost analysis
+counts the scanned body once, so both read low there (launch/plan_scale.py counts unscanned).
 """
 
 from __future__ import annotations

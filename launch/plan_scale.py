@@ -8,8 +8,8 @@ The recipe's train step (its model and dtype) is compiled, not run, for each of 
 buckets at --compile_batch examples, unscanned and without remat: XLA's cost analysis counts a
 scanned loop's body once, and MFU counts the model's FLOPs, not remat's recomputation. The FLOPs
 scale linearly with the batch, so the recipe's batch costs `flops / compile_batch *
-train.batch_size` per step. --bucket_share gives
-the fraction of steps in each bucket (default: all in the largest, an upper bound).
+train.batch_size` per step. --bucket_share gives the fraction of steps in each bucket (default:
+all in the largest, an upper bound).
 """
 
 from __future__ import annotations
