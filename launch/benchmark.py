@@ -46,14 +46,16 @@ _ONE = flags.DEFINE_string("one", None, "Internal: run one Setting (JSON) and pr
 
 OBJECTS_PER_FRAME, TEXT, TARGET = 36, 40, 20
 # Dense peak TFLOP/s per chip by compute dtype (vendor figures, no sparsity), matched against
-# `device_kind` by substring: MFU is reported where the device is one of these.
+# `device_kind` by substring, first match first ("TPU v5 lite" is v5e; v5p reports "TPU v5" or
+# "TPU v5p"): MFU is reported where the device is one of these.
 DEVICE_PEAK_TFLOPS = {
     "H100": {"bfloat16": 989.0, "float32": 67.0},
     "H200": {"bfloat16": 989.0, "float32": 67.0},
     "A100": {"bfloat16": 312.0, "float32": 19.5},
     "TPU v4": {"bfloat16": 275.0, "float32": 275.0},
     "TPU v5 lite": {"bfloat16": 197.0, "float32": 197.0},
-    "TPU v5p": {"bfloat16": 459.0, "float32": 459.0},
+    "TPU v5": {"bfloat16": 459.0, "float32": 459.0},
+    "TPU v6 lite": {"bfloat16": 918.0, "float32": 918.0},
 }
 
 

@@ -54,6 +54,7 @@ def main(argv) -> None:
     import jax.numpy as jnp
 
     from emma_jax import vocabulary
+    from emma_jax.compilation_cache import use_compilation_cache
     from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import evaluate
     from emma_jax.model import Emma, check_params
@@ -63,6 +64,7 @@ def main(argv) -> None:
     from emma_jax.training.run_config import model_config
 
     config = _CONFIG.value
+    use_compilation_cache(config.compilation_cache_dir)
     checkpoint_dir, run_dir = checkpoint_paths(_CHECKPOINT.value)
     params, _, step = checkpoints.load_checkpoint(checkpoint_dir, step=_STEP.value)
     model_cfg = model_config(config)
@@ -75,14 +77,14 @@ def main(argv) -> None:
         report, decoding_config = _downstream_report(config, model, params, run_dir, step)
     else:
         decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
-        train, batches = loop.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
+        train, validation = loop.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
         train.close()
         variant = vocabulary.variant_for_size(model_cfg.vocab_size)
         tokenizer = load_tokenizer(_TOKENIZER.value, variant) if _TOKENIZER.value else run_tokenizer(config, run_dir, variant)
         decode_text = evaluate.ids_to_text if tokenizer is None else evaluate.tokenizer_text_decoder(tokenizer)
-        log.info("decoding %d validation batches (the first compiles the decoder)", len(batches))
-        report = evaluate.evaluate(model, params, batches, decoding_config, split=_SPLIT.value, step=step,
-                                   decode_text=decode_text, samples_per_task=_SAMPLES.value)
+        log.info("decoding %d validation batches (the first compiles the decoder)", len(validation.batches))
+        report = evaluate.evaluate(model, params, validation.batches, decoding_config, split=_SPLIT.value, step=step,
+                                   decode_text=decode_text, references=validation.references, samples_per_task=_SAMPLES.value)
     paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
     settings = {k: v for k, v in dataclasses.asdict(decoding_config).items() if k in ("max_length", "min_length", "num_beams")}
     print(f"{_SPLIT.value} split of {checkpoint_dir / str(step)}: {report.num_examples} examples, decoding {settings}")

@@ -60,10 +60,12 @@ def main(argv) -> None:
     if jax.process_index() > 0:
         logging.getLogger("emma_jax").setLevel(logging.WARNING)
 
+    from emma_jax.compilation_cache import use_compilation_cache
     from emma_jax.convert import load_init_checkpoint
     from emma_jax.training import loop
 
     config = _CONFIG.value
+    use_compilation_cache(config.compilation_cache_dir)
     path = _INIT.value or config.downstream.init_checkpoint
     load_init = functools.partial(load_init_checkpoint, path, _INIT_CONFIG.value, allow_unsafe_pickle=_UNSAFE.value)
     result = loop.train(config, _WORKDIR.value, load_init=load_init if path else None,

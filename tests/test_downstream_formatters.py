@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -298,6 +299,28 @@ def test_negative_proba_is_about_half(tokenizer):
         for _ in range(200)
     ]
     assert 0.4 < np.mean(negatives) < 0.6
+
+
+def test_prompts_are_drawn_as_the_original_draws_them(tokenizer):
+    """Training draws among the original's TASK_TEMPLATES_MAP prompts (3 for AE, 4 for VG) uniformly,
+    as its datasets' random.choice; without an rng (validation, the agent) the first, as its API."""
+    assert ds.ACTION_PROMPTS == ("Act according to the instruction: {instruction}", "Execute the instruction: {instruction}",
+                                 "Follow the instruction: {instruction}")
+    assert ds.GROUNDING_PROMPTS == ("Find the object: {caption}", "Locate the object: {caption}", "Pick the object: {caption}",
+                                    "Select the object: {caption}")
+    action, search = simbot.parse_instance(hammer_row(), "hammer"), simbot.parse_instance(search_row(selected="Apple_01"), "s")
+    heads = {"ae": [], "vg": []}
+    for seed in range(400):
+        ae = ds.format_action_execution(action, hammer_frames(), tokenizer, NAMES, rng=np.random.default_rng(seed))
+        vg = ds.format_visual_grounding(search, [apple_frame()], tokenizer, NAMES, rng=np.random.default_rng(seed))
+        heads["ae"].append(ae.source_text.split(": inventory:")[0])
+        heads["vg"].append(vg.source_text.split(": inventory:")[0])
+    for key, prompts in (("ae", ds.ACTION_PROMPTS), ("vg", ds.GROUNDING_PROMPTS)):
+        counts = collections.Counter(heads[key])
+        assert set(counts) == {p.split(": {")[0].lower() for p in prompts}
+        assert all(abs(c / 400 - 1 / len(prompts)) < 0.07 for c in counts.values()), counts
+    assert ds.format_action_execution(action, hammer_frames(), tokenizer, NAMES).source_text.startswith("act according to")
+    assert ds.format_visual_grounding(search, [apple_frame()], tokenizer, NAMES).source_text.startswith("find the object")
 
 
 # --- contextual routing ------------------------------------------------------------------

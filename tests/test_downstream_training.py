@@ -109,7 +109,7 @@ def test_recipe_reads_the_originals_databases_and_feature_files(fixtures_dir, tm
     batch = next(train)
     assert batch["language_token_ids"].shape == (8, 128) and batch["labels"].shape == (8, 128)
     assert batch["scene_features"].shape[1] in (1, 2, 4, 8, 15)
-    tasks = {int(t) for b in validation for t in b["task_id"] if t != FILLER_TASK_ID}
+    tasks = {int(t) for b in validation.batches for t in b["task_id"] if t != FILLER_TASK_ID}
     assert tasks == {task_id(ds.ROUTING_TASK), task_id(ds.ACTION_TASK)}  # the fixtures have no Search instructions
 
 

@@ -87,8 +87,9 @@ def run_launcher(*args, source="synthetic"):
 
 def test_launch_eval_writes_metrics_samples_and_tensorboard(tmp_path):
     save_checkpoint(tmp_path, "emma-tiny")
-    result = run_launcher(f"--checkpoint={tmp_path}", "--num_beams=2")
+    result = run_launcher(f"--checkpoint={tmp_path}", "--num_beams=2", f"--config.compilation_cache_dir={tmp_path / 'xla'}")
     assert result.returncode == 0, result.stderr[-3000:]
+    assert any((tmp_path / "xla").iterdir())  # the config's compilation cache holds the decoder
     written = json.loads((tmp_path / "eval" / "validation_step3.json").read_text())
     assert written["num_examples"] == 12  # the filler rows of the last batch are not counted
     assert sum(written["counts"].values()) == 12

@@ -44,11 +44,6 @@ def test_vqa_accuracy_means_over_questions():
     assert acc == pytest.approx(0.5)
 
 
-def test_caption_tokens_drop_punctuation_and_split_clitics():
-    assert metrics.caption_tokens("A Dog's bone, on the grass.") == "a dog 's bone on the grass"
-    assert metrics.caption_tokens("It isn't (really) red!") == "it is n't really red"
-
-
 def test_captioning_perfect_and_ranked():
     refs = [["a man riding a red bike", "a person on a bike"], ["two dogs play in the snow"]]
     perfect = metrics.captioning_scores(["A man riding a red bike.", "Two dogs play in the snow"], refs)

@@ -189,10 +189,23 @@ def test_ordered_shards_are_disjoint_and_cover_the_split(dataset, example_fn):
     assert {k for share in keys for k in share} == {(t, r, i) for t in tasks for r, i in index.task_examples[t].tolist()}
     runs = [list(pl.ordered_batches(source, index, example_fn, BUCKETS_4, tasks=tasks, process_index=p, process_count=3)) for p in range(3)]
     assert len({len(run) for run in runs}) == 1
-    for batches in zip(*runs):
-        assert len({b["object_features"].shape for b in batches}) == 1  # same bucket on every process
-    real_rows = sum(int((b["task_id"] != FILLER_TASK_ID).sum()) for run in runs for b in run)
+    for pairs in zip(*runs):
+        assert len({b["object_features"].shape for b, _ in pairs}) == 1  # same bucket on every process
+    real_rows = sum(int((b["task_id"] != FILLER_TASK_ID).sum()) for run in runs for b, _ in run)
     assert real_rows == sum(map(len, keys))
+    # Each row's references: every caption of the image, every answer of the question; {} for fillers.
+    instances = pl.LazyInstances(source)
+    for (batch, references), share in zip((pair for run in runs for pair in run), (s[k : k + 4] for s in shares for k in range(0, len(s), 4))):
+        assert len(references) == len(batch["task_id"])
+        for row, refs in enumerate(references):
+            if batch["task_id"][row] == FILLER_TASK_ID:
+                assert refs == {}
+                continue
+            request, instance = share[row], instances[share[row].record]
+            if request.task == "captioning":
+                assert refs == {"captions": tuple(instance.captions)}
+            else:
+                assert refs == {"answers": instance.qa_pairs[request.item].answers}
 
 
 def test_choose_bucket_takes_the_shortest_that_fits():

@@ -112,6 +112,10 @@ def test_grounding_and_dense_captioning_point_at_the_matching_box(examples):
         if output.task == "visual_grounding":
             assert output.target_text == f"<vis_token_{row + 1}>"
             np.testing.assert_array_equal(encoded.target_token_ids, [0, vocabulary.FIRST_VIS_TOKEN_ID + row, 2])
+            # the reference is the annotated box of that region, not the detected box it matched
+            annotated = {r.box for r in instance.regions if r.caption == caption and _best_row(r.box, detected)[0] == row}
+            assert output.references == encoded.references and set(output.references) == {"box"}
+            assert output.references["box"] in annotated and output.references["box"] != tuple(detected[row])
         checked += 1
     assert checked == 40
 
@@ -152,8 +156,10 @@ def test_prompts_come_from_the_templates_and_targets_from_annotations(examples):
         assert any(r.match(output.source_text) for r in regexes), output.source_text
         if output.task == "captioning":
             assert output.target_text in instance.captions
+            assert output.references == {"captions": instance.captions, "image": instance.instance_id}
         elif output.task == "vqa":
-            assert any(output.target_text in qa.answers for qa in instance.qa_pairs)
+            asked = [qa.answers for qa in instance.qa_pairs if qa.question in output.source_text and output.target_text in qa.answers]
+            assert set(output.references) == {"answers"} and output.references["answers"] in asked
         elif output.task == "itm":
             assert output.target_text in ("true", "false")
         elif output.task == "mlm":

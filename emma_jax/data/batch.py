@@ -37,7 +37,7 @@ right with `decoder_start_token_id` (2) in front, as `shift_right(labels)`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -62,7 +62,7 @@ DOWNSTREAM_TASK_NAMES: tuple[str, ...] = (
     "action_execution",
     "downstream_visual_grounding",
 )
-TASK_NAMES: tuple[str, ...] = PRETRAINING_TASK_NAMES + DOWNSTREAM_TASK_NAMES
+TASK_NAMES: tuple[str, ...] = PRETRAINING_TASK_NAMES + DOWNSTREAM_TASK_NAMES + ("nlvr2",)  # ids: positions here
 
 FLOAT_FIELDS = ("scene_features", "scene_coordinates", "object_features", "object_coordinates")
 
@@ -96,7 +96,8 @@ class EncodedExample:
 
     Arrays are unpadded: f frames, n objects (all frames concatenated), l text and t target
     tokens. `target_token_ids` holds `<s> … </s>`. Temporal ids (0 pad, -1 text/history,
-    k >= 1 future frame k) are set only for 3-D masks.
+    k >= 1 future frame k) are set only for 3-D masks. `references` travel to evaluation, not
+    into batches (see `pretraining.TaskOutput`).
     """
 
     scene_features: np.ndarray  # (f, scene_dim) float32
@@ -112,6 +113,7 @@ class EncodedExample:
     scene_temporal_ids: np.ndarray | None = None  # (f,) int
     object_temporal_ids: np.ndarray | None = None  # (n,) int
     target_temporal_ids: np.ndarray | None = None  # (t,) int
+    references: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def uses_temporal_masks(self) -> bool:
@@ -267,6 +269,30 @@ class IndexedBatches:
 
     def close(self) -> None:
         """Nothing runs in the background."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalBatches:
+    """A split read once for evaluation: its batches and, per batch and row, the references its
+    generation metrics score against (`EncodedExample.references`; {} for filler rows and for
+    tasks scored on their labels alone)."""
+
+    batches: list[dict[str, np.ndarray]]
+    references: list[list[Mapping[str, Any]]]
+
+    @classmethod
+    def of(cls, pairs: Iterable[tuple[dict[str, np.ndarray], list[Mapping[str, Any]]]]) -> "EvalBatches":
+        """From `ordered_batches`' (batch, references) pairs."""
+        batches, references = [], []
+        for batch, refs in pairs:
+            batches.append(batch)
+            references.append(refs)
+        return cls(batches, references)
+
+    @classmethod
+    def unreferenced(cls, batches: Sequence[dict[str, np.ndarray]]) -> "EvalBatches":
+        """Batches scored on their labels alone."""
+        return cls(list(batches), [[{}] * len(b["task_id"]) for b in batches])
 
 
 def synthetic_examples(

@@ -20,7 +20,7 @@ import dataclasses
 import logging
 import threading
 import time
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence
 
 import grain.python as grain
 import numpy as np
@@ -164,7 +164,10 @@ class BatchMaker:
     def batch(self, requests: Sequence[ExampleRequest], shape: BatchShape) -> Batch:
         """The requests' examples padded into `shape`, row k holding request k; unusable requests
         and rows past the last request are filler rows."""
-        examples = self.examples(requests)
+        return self.collate(requests, self.examples(requests), shape)
+
+    def collate(self, requests: Sequence[ExampleRequest], examples: Sequence[EncodedExample | None], shape: BatchShape) -> Batch:
+        """`examples` (of `requests`, None where unusable) as `batch` lays them out."""
         usable = [k for k, ex in enumerate(examples) if ex is not None]
         if not usable:
             return self.fillers(requests, shape)
@@ -372,9 +375,10 @@ def ordered_batches(
     seed: int = 0,
     process_index: int = 0,
     process_count: int = 1,
-) -> Iterator[Batch]:
-    """Each example of `tasks` once, for evaluation. Every process yields the same number of
-    batches, the k-th of the same shape on all; rows past a share's end are fillers."""
+) -> Iterator[tuple[Batch, list[Mapping[str, Any]]]]:
+    """Each example of `tasks` once, for evaluation: (batch, each row's references). Every process
+    yields the same number of batches, the k-th of the same shape on all; rows past a share's end
+    are fillers."""
     buckets = check_buckets(buckets)
     batch_size = buckets[0].batch_size
     shares = [ordered_requests(index, tasks, p, process_count) for p in range(process_count)]
@@ -384,7 +388,12 @@ def ordered_batches(
         records = [r.record for part in parts for r in part]
         shape = choose_bucket(buckets, int(index.num_frames[records].max()), int(index.num_regions[records].max()))
         mine = parts[process_index]
-        yield maker.batch(mine, shape) if mine else maker.fillers([r for part in parts for r in part], shape)
+        if not mine:
+            yield maker.fillers([r for part in parts for r in part], shape), [{}] * batch_size
+            continue
+        examples = maker.examples(mine)
+        references = [dict(ex.references) if ex is not None else {} for ex in examples]
+        yield maker.collate(mine, examples, shape), references + [{}] * (batch_size - len(mine))
 
 
 def measure_throughput(batches: Iterator[Batch], *, num_steps: int, warmup_steps: int = 2) -> dict[str, float]:

@@ -5,10 +5,12 @@ row, what the metrics need; `score` applies each task's metric from `metrics`; `
 puts per-task metrics in JSON and TensorBoard and a readable sample of predictions beside their
 inputs (`write_report_files`, which the training loop's evaluator also calls).
 
-References beyond the batch's `labels` (the ten VQA answers, all captions of an image, a
-grounding box) come in as one mapping per row: {"answers": [...]}, {"captions": [...]},
-{"box": (x1, y1, x2, y2)}. Without them the decoded label is the one reference, and a grounding
-target is the box of the object its `<vis_token_n>` names.
+References beyond the batch's `labels` come in as one mapping per row (`EvalBatches.references`,
+made by the tasks): {"answers": [...]} (a VQA question's human answers, usually
+ten), {"captions": [...], "image": id} (all captions of an image, scored once per image),
+{"box": (x1, y1, x2, y2)} (a grounded region's annotated box), {"label": ..., "sentence": ...}
+(NLVR2: consistency groups by statement). Without them the decoded label is
+the one reference, and a grounding target is the box of the object its `<vis_token_n>` names.
 """
 
 from __future__ import annotations
@@ -121,9 +123,15 @@ def decode_batches(
         raise ValueError(f"{len(per_batch)} reference lists for {len(batches)} batches")
     for batch, refs in zip(batches, per_batch):
         tokens = np.asarray(decoding.generate(model, params, batch, config).tokens)
-        for i in np.flatnonzero(np.asarray(batch["task_id"]) != FILLER_TASK_ID):
-            examples.append(_row_example(batch, int(i), tokens, decode_text, refs[i] if refs else {}))
+        examples += decoded_rows(batch, tokens, decode_text, refs)
     return examples
+
+
+def decoded_rows(batch: Mapping[str, np.ndarray], tokens: np.ndarray, decode_text: TextDecoder = ids_to_text,
+                 references: Sequence[Mapping[str, Any]] | None = None) -> list[DecodedExample]:
+    """The real rows of one batch (filler rows, task_id -1, are skipped) with their generated `tokens`."""
+    real = np.flatnonzero(np.asarray(batch["task_id"]) != FILLER_TASK_ID)
+    return [_row_example(batch, int(i), tokens, decode_text, references[i] if references else {}) for i in real]
 
 
 def task_scores(task: str, examples: Sequence[DecodedExample]) -> dict[str, float]:
@@ -132,10 +140,21 @@ def task_scores(task: str, examples: Sequence[DecodedExample]) -> dict[str, floa
     if task == "vqa":
         answers = [e.references.get("answers", [e.target]) for e in examples]
         return {"accuracy": metrics.vqa_accuracy(predictions, answers)}
-    if task in ("captioning", "dense_captioning"):
-        return metrics.captioning_scores(predictions, [e.references.get("captions", [e.target]) for e in examples])
+    if task == "captioning":
+        # Scored once per image against all its captions, as the COCO evaluation does (a
+        # validation split has one row per caption).
+        first_per_image: dict[Any, DecodedExample] = {}
+        for k, e in enumerate(examples):
+            first_per_image.setdefault(e.references.get("image", k), e)
+        per_image = list(first_per_image.values())
+        return metrics.captioning_scores([e.prediction for e in per_image], [e.references.get("captions", [e.target]) for e in per_image])
+    if task == "dense_captioning":
+        return metrics.captioning_scores(predictions, [[e.target] for e in examples])
     if task == "itm":
         return {"accuracy": metrics.accuracy(predictions, [e.target for e in examples])}
+    if task == "nlvr2":
+        labels = [e.references.get("label", e.target) for e in examples]
+        return metrics.nlvr2_scores(predictions, labels, [e.references.get("sentence", e.input_text) for e in examples])
     if task == "visual_grounding":
         # A row whose target names no object cannot be matched: it counts as a miss.
         predicted = [None if None in (e.predicted_box, e.target_box) else np.asarray(e.predicted_box) for e in examples]

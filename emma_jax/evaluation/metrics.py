@@ -20,6 +20,7 @@ from pycocoevalcap.bleu.bleu import Bleu
 from pycocoevalcap.cider.cider import Cider
 
 from emma_jax import vocabulary
+from emma_jax.evaluation.ptb_tokenizer import coco_caption_tokens
 
 IGNORE_LABEL = -100
 
@@ -114,6 +115,20 @@ def macro_f1(predictions: Sequence[Hashable], references: Sequence[Hashable]) ->
 # --- contextual routing ------------------------------------------------------------------
 
 CR_OTHER = "other"
+
+
+def nlvr2_scores(predictions: Sequence[str], labels: Sequence[str], sentences: Sequence[str]) -> dict[str, float]:
+    """NLVR2's accuracy, and consistency: the share of statements whose every image pair is right.
+
+    Labels compare case-insensitively (the original lowercases the prediction only, which would
+    miss a `True` label spelled as the annotation spells it)."""
+    _check_lengths("nlvr2", predictions, labels)
+    _check_lengths("nlvr2", predictions, sentences)
+    right = [_normalize_label(p) == _normalize_label(label) for p, label in zip(predictions, labels)]
+    by_sentence: dict[str, bool] = {}
+    for sentence, ok in zip(sentences, right):
+        by_sentence[sentence] = by_sentence.get(sentence, True) and ok
+    return {"accuracy": mean(right, name="nlvr2 accuracy"), "consistency": mean(list(by_sentence.values()), name="nlvr2 consistency")}
 
 
 def cr_class(token_ids: Sequence[int], variant: str = "cr") -> str:
@@ -215,24 +230,14 @@ def vqa_accuracy(predictions: Sequence[str], answers: Sequence[Sequence[str]]) -
 
 # --- captioning --------------------------------------------------------------------------
 
-_CAPTION_PUNCTUATION = re.compile(r"[.,?!:;\"`()\[\]{}\-]+|'(?!\w)|(?<!\S)'(?!(?:s|re|ve|ll|d|m)\b)")
-_CLITIC = re.compile(r"(\w)('s|'re|'ve|'ll|'d|'m|n't)\b")
-
-
-def caption_tokens(text: str) -> str:
-    """Lowercased words without punctuation, clitics split off: a java-free stand-in for the
-    PTB tokenizer of the COCO caption evaluation."""
-    text = _CLITIC.sub(r"\1 \2", text.lower())
-    return " ".join(_CAPTION_PUNCTUATION.sub(" ", text).split())
-
-
 def captioning_scores(predictions: Sequence[str], references: Sequence[Sequence[str]]) -> dict[str, float]:
-    """Corpus BLEU-4 and CIDEr-D (pycocoevalcap scorers) over tokenized captions."""
+    """Corpus BLEU-4 and CIDEr-D (pycocoevalcap scorers) over captions tokenized as the COCO
+    caption evaluation does (`ptb_tokenizer.coco_caption_tokens`)."""
     _check_lengths("captioning", predictions, references)
     if any(not refs for refs in references):
         raise ValueError("captioning: every prediction needs at least one reference caption")
-    res = {i: [caption_tokens(p)] for i, p in enumerate(predictions)}
-    gts = {i: [caption_tokens(r) for r in refs] for i, refs in enumerate(references)}
+    res = {i: [coco_caption_tokens(p)] for i, p in enumerate(predictions)}
+    gts = {i: [coco_caption_tokens(r) for r in refs] for i, refs in enumerate(references)}
     bleu, _ = Bleu(4).compute_score(gts, res, verbose=0)
     cider, _ = Cider().compute_score(gts, res)
     return {"bleu4": float(bleu[3]), "cider": float(cider)}
@@ -296,7 +301,6 @@ __all__ = [
     "EmptyEvaluationError",
     "accuracy",
     "box_iou",
-    "caption_tokens",
     "captioning_scores",
     "content_tokens",
     "contextual_routing_scores",
@@ -305,6 +309,7 @@ __all__ = [
     "grounding_accuracy",
     "macro_f1",
     "mean",
+    "nlvr2_scores",
     "normalize_vqa_answer",
     "predicted_box",
     "teacher_forced_exact_match",

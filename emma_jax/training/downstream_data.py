@@ -23,6 +23,7 @@ import ml_collections
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data import downstream_pipeline as dp
+from emma_jax.data.batch import EvalBatches
 from emma_jax.data.sources.simbot import ObjectNames, parse_instance, read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import Tokenizer, load_tokenizer
@@ -119,7 +120,7 @@ def _buckets(config: ml_collections.ConfigDict, batch_size: int):
 
 def downstream_datasets(
     config: ml_collections.ConfigDict, model_config: EmmaConfig, workdir: str, rows: slice, process_index: int, process_count: int
-) -> tuple[dp.DownstreamBatches, list[dict]]:
+) -> tuple[dp.DownstreamBatches, EvalBatches]:
     """The training stream (this process's `rows` of each global batch) and the validation batches."""
     s, batch_size = config.downstream, config.train.batch_size
     train_split, valid_split = _split(config, "train"), _split(config, "valid")
@@ -131,15 +132,15 @@ def downstream_datasets(
         train_split, train_items, tokenizer, settings, _buckets(config, batch_size),
         global_batch_size=batch_size, rows=rows, weights=weights, seed=config.data.seed,
     )  # fmt: skip
-    validation = [
+    validation = EvalBatches.unreferenced([
         batch
         for batch, _ in dp.ordered_batches(valid_split, valid_items, tokenizer, settings, _buckets(config, batch_size // process_count),
                                            process_index=process_index, process_count=process_count)  # fmt: skip
-    ]
+    ])
     logger.info(
         "downstream data (%s, %s vocabulary): %d training examples %s, %d validation examples in %d batches",
         config.data.source, tokenizer.variant, len(train_items), dict(collections.Counter(i.group for i in train_items)),
-        len(valid_items), len(validation),
+        len(valid_items), len(validation.batches),
     )  # fmt: skip
     return train, validation
 

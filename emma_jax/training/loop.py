@@ -24,7 +24,7 @@ import optax
 
 from emma_jax import files, vocabulary
 from emma_jax.configs import EmmaConfig
-from emma_jax.data.batch import TASK_NAMES, BatchShape, IndexedBatches, collate, synthetic_examples
+from emma_jax.data.batch import TASK_NAMES, BatchShape, EvalBatches, IndexedBatches, collate, synthetic_examples
 from emma_jax.errors import RunError
 from emma_jax.evaluation import decoding, evaluate
 from emma_jax.model import Emma, init_variables
@@ -33,6 +33,7 @@ from emma_jax.training import checkpoints, parallel, preemption, report
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, downstream_datasets
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.metric_writer import MetricWriter
+from emma_jax.training.nlvr2_data import NLVR2_SOURCES, nlvr2_datasets
 from emma_jax.training.optimizer import Optimizer, make_optimizer
 from emma_jax.training.pretraining_data import pretraining_datasets, run_tokenizer
 from emma_jax.training.run_config import config_changes, model_config, optimizer_config, unsafe_changes, validate
@@ -64,7 +65,7 @@ class SyntheticBatches(IndexedBatches):
 
 def make_datasets(
     config: ml_collections.ConfigDict, model_cfg: EmmaConfig, workdir: str | None = None
-) -> tuple[Iterator[Batch], list[Batch]]:
+) -> tuple[Iterator[Batch], EvalBatches]:
     """The training stream (with `state()` / `restore()`) and the validation batches of a run."""
     d = config.data
     if d.source != "synthetic" and workdir is None:
@@ -72,6 +73,8 @@ def make_datasets(
     if d.source in DOWNSTREAM_SOURCES:
         rows = parallel.process_rows(config.train.batch_size)
         return downstream_datasets(config, model_cfg, workdir, rows, jax.process_index(), jax.process_count())
+    if d.source in NLVR2_SOURCES:
+        return nlvr2_datasets(config, workdir, parallel.process_rows(config.train.batch_size))
     if d.source != "synthetic":
         return pretraining_datasets(config, workdir, jax.process_index(), jax.process_count())
     shape = BatchShape(config.train.batch_size, d.num_frames, d.num_objects, d.text_length, d.target_length)
@@ -85,7 +88,7 @@ def make_datasets(
     val_pool = synthetic_examples(d.num_validation_examples, shape, seed=d.seed + 1, **kw)
     size = shape.batch_size  # each validation example once; the last batch is topped up with filler rows
     val = [collate(val_pool[k : k + size], shape) for k in range(0, len(val_pool), size)]
-    return train, [{name: array[rows] for name, array in batch.items()} for batch in val]
+    return train, EvalBatches.unreferenced([{name: array[rows] for name, array in batch.items()} for batch in val])
 
 
 # --- model, state and compiled steps ---------------------------------------------------------
@@ -352,7 +355,7 @@ def evaluate_loss(setup: Setup, params: Any, batches: list[Batch]) -> dict[str, 
 
 
 def generation_evaluator(
-    config: ml_collections.ConfigDict, setup: Setup, batches: list[Batch], workdir: Any
+    config: ml_collections.ConfigDict, setup: Setup, validation: EvalBatches, workdir: Any
 ) -> Callable[[int, TrainState], dict[str, float]] | None:
     """`(step, state) -> scalars`: decode the validation batches, score every task and write
     `eval/validation_step<N>.*`, when `eval.generation` is on (None otherwise). Single-process
@@ -368,8 +371,8 @@ def generation_evaluator(
 
     def run(step: int, state: TrainState) -> dict[str, float]:
         params = jax.device_get(host_state(setup, state).params)
-        result = evaluate.evaluate(setup.model, params, batches, decoding_config, step=step, decode_text=decode_text,
-                                   samples_per_task=config.eval.samples_per_task)
+        result = evaluate.evaluate(setup.model, params, validation.batches, decoding_config, step=step, decode_text=decode_text,
+                                   references=validation.references, samples_per_task=config.eval.samples_per_task)
         evaluate.write_report_files(result, workdir)
         return result.scalars()
 
@@ -403,7 +406,7 @@ def train(
             check = functools.partial(check_resumed_config, config, checkpointer.directory, tuple(allow_config_change))
             restored = checkpointer.restore(restore_target(setup), check_config=check, set_aside_unreadable=True)
             checkpointer.set_aside_unfinished()
-            train_data, val_batches = make_datasets(config, setup.model_config, workdir)
+            train_data, validation = make_datasets(config, setup.model_config, workdir)
             if restored is not None:
                 state = device_state(setup, restored.state)
                 train_data.restore(restored.data_position)
@@ -422,7 +425,7 @@ def train(
     step = start_step = int(jax.device_get(host_state(setup, state).step))
     writer = MetricWriter(workdir, resume_step=step)
     last_saved = restored.step if restored is not None else None
-    generate = generation_evaluator(config, setup, val_batches, workdir)
+    generate = generation_evaluator(config, setup, validation, workdir)
     clock = StepClock()
 
     losses: dict[int, float] = {}
@@ -492,7 +495,7 @@ def train(
                     flush()
                 if evaluated:
                     with clock.paused():
-                        writer.write(step, evaluate_loss(setup, state.params, val_batches))
+                        writer.write(step, evaluate_loss(setup, state.params, validation.batches))
                         if generate is not None:
                             logger.info("step %d: decoding the validation split", step)
                             writer.write(step, generate(step, state))

@@ -25,7 +25,7 @@ from emma_jax import files
 from emma_jax.data import instances as inst
 from emma_jax.data import pipeline as pl
 from emma_jax.data import synthetic, tfds_builder
-from emma_jax.data.batch import BatchShape
+from emma_jax.data.batch import BatchShape, EvalBatches
 from emma_jax.data.tasks.pretraining import TEMPLATES, LengthLimits
 from emma_jax.data.tokenizer import SENTENCEPIECE_FILE, Tokenizer, load_tokenizer, train_sentencepiece
 
@@ -55,7 +55,7 @@ class PipelineBatches:
         self.pipeline.close()
 
 
-def _split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[str]:
+def split_text(split: tuple[pl.RecordSource, tfds_builder.SplitIndex]) -> list[str]:
     """The task prompts and every caption, question, answer and region description of a split."""
     records, _ = split
     lines = [re.sub(r"\{[^}]*\}", "", prompt) for prompts in TEMPLATES.values() for prompt in prompts]
@@ -142,15 +142,15 @@ def _tasks(d: ml_collections.ConfigDict, index: tfds_builder.SplitIndex) -> tupl
 
 def pretraining_datasets(
     config: ml_collections.ConfigDict, workdir: str, process_index: int, process_count: int
-) -> tuple[PipelineBatches, list[dict]]:
-    """The training stream and the validation batches (each example once) of a run."""
+) -> tuple[PipelineBatches, EvalBatches]:
+    """The training stream and the validation batches (each example once, with its references) of a run."""
     d, batch_size = config.data, config.train.batch_size
     train_split, val_split = _splits(d)
     tokenizer = load_tokenizer(d.tokenizer) if d.tokenizer else None
     if tokenizer is None:
         if d.source != "generated":
             raise ValueError("data.tokenizer must name a tokenizer (the released BPE folder or a sentencepiece .model)")
-        tokenizer = workdir_tokenizer(lambda: _split_text(train_split), workdir)
+        tokenizer = workdir_tokenizer(lambda: split_text(train_split), workdir)
     local_batch = batch_size // process_count
     buckets = tuple(
         BatchShape(local_batch, f, f * d.objects_per_frame, d.text_length, d.target_length) for f in sorted(set(d.bucket_frames))
@@ -178,7 +178,7 @@ def pretraining_datasets(
         process_count=process_count,
     )
     val_tasks = tuple(t for t in tasks if val_split[1].task_sizes.get(t, 0) > 0)
-    validation = list(
+    validation = EvalBatches.of(
         pl.ordered_batches(
             *val_split,
             example_fn(val_split),
@@ -193,7 +193,7 @@ def pretraining_datasets(
         "pretraining data (%s): tasks %s, %d validation batches, tokenizer %s",
         d.source,
         {t: train_split[1].task_sizes[t] for t in tasks},
-        len(validation),
+        len(validation.batches),
         os.fspath(d.tokenizer) if d.tokenizer else "generated",
     )
     return PipelineBatches(pipeline), validation

@@ -17,11 +17,12 @@ from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
 from emma_jax.model.attention import ATTENTION_CHOICES
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
+from emma_jax.training.nlvr2_data import NLVR2_SOURCES, nlvr2_settings
 from emma_jax.training.optimizer import DECAY_MASKS, SCHEDULES, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
 
 PARALLEL_MODES = ("jit", "pmap")
-DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES
+DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES + NLVR2_SOURCES
 MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
 DTC_RECIPES = ("paper", "original")  # configs/dtc_*.py: the paper's settings, or the original's
@@ -97,12 +98,16 @@ def default_config() -> ml_collections.ConfigDict:
         freeze_pad_row=False,  # the original trains the pad row (its tied LM head's gradient); True fixes it
     )
     c.downstream = downstream_settings()  # the DTC recipes' settings (configs/dtc_*.py)
+    c.nlvr2 = nlvr2_settings()  # data.source nlvr2 / generated_nlvr2 (emma_jax.training.nlvr2_data)
     c.parallel = dict(
         mode="jit",  # jit over a (data, model) mesh, or pmap data parallelism
         data=-1,  # data-parallel size; -1: all devices the model axis leaves
         model=1,
         rules="data_parallel",  # a preset of emma_jax.training.parallel.RULE_PRESETS
     )
+    # JAX's persistent compilation cache (emma_jax.compilation_cache): a directory where the
+    # launchers keep compiled programs, so a restarted run or evaluation skips recompiling. "": off.
+    c.compilation_cache_dir = ""
     c.lock()
     c.model.overrides.unlock()  # any EmmaConfig field; checked by EmmaConfig.from_dict
     return c
@@ -141,6 +146,7 @@ SAFE_TO_CHANGE = (
     "eval",
     "optimizer.schedule_steps",
     "downstream.init_checkpoint",  # read by a fresh run only
+    "compilation_cache_dir",
 )
 
 

@@ -38,8 +38,15 @@ IOU_THRESHOLD = 0.5  # a region matches an object box when IoU > 0.5 (strictly)
 MAX_TEXT_TOKENS = 64  # the API tokenizer's model_max_length (reference §4)
 EMPTY_INVENTORY = "empty"
 NEGATIVE_TRIES = 64  # draws from the negative pool before an example stays positive
-ACTION_PROMPT = "Act according to the instruction: {instruction}"
-GROUNDING_PROMPT = "Find the object: {caption}"
+# The original's TASK_TEMPLATES_MAP prompts: its training datasets draw one per example
+# (random.choice), its API input builders always use the first.
+ACTION_PROMPTS = (
+    "Act according to the instruction: {instruction}",
+    "Execute the instruction: {instruction}",
+    "Follow the instruction: {instruction}",
+)
+GROUNDING_PROMPTS = ("Find the object: {caption}", "Locate the object: {caption}", "Pick the object: {caption}", "Select the object: {caption}")
+ACTION_PROMPT, GROUNDING_PROMPT = ACTION_PROMPTS[0], GROUNDING_PROMPTS[0]
 ROUTING_PROMPT = "Predict the system act: {instruction}"
 
 ACT, SEARCH = "<act>", "<search>"
@@ -102,9 +109,15 @@ def clarification_text(qa: ClarificationQA, *, instance_id: str) -> str:
     return f"<<driver>> {qa.question.lower()} <<commander>> {qa.answer}"
 
 
-def action_source_text(instruction: str, inventory: str, clarification: ClarificationQA | None, *, instance_id: str) -> str:
-    """The AE input: `act according to the instruction: inventory: X. <<commander>> ...`."""
-    text = ACTION_PROMPT.format(instruction=f"Inventory: {inventory}. <<commander>> {instruction}")
+def draw_prompt(prompts: Sequence[str], rng: np.random.Generator | None) -> str:
+    """One of `prompts` uniformly with `rng` (training), else the first (validation, the agent)."""
+    return prompts[int(rng.integers(len(prompts)))] if rng is not None else prompts[0]
+
+
+def action_source_text(instruction: str, inventory: str, clarification: ClarificationQA | None, *, instance_id: str,
+                       prompt: str = ACTION_PROMPT) -> str:
+    """The AE input: `act according to the instruction: inventory: X. <<commander>> ...` (or another of ACTION_PROMPTS)."""
+    text = prompt.format(instruction=f"Inventory: {inventory}. <<commander>> {instruction}")
     if clarification is not None:
         text = f"{text}. {clarification_text(clarification, instance_id=instance_id)}"
     return format_instruction(text)
@@ -115,9 +128,9 @@ def routing_source_text(instruction: str, inventory: str) -> str:
     return ROUTING_PROMPT.format(instruction=format_instruction(f"Inventory: {inventory}. {instruction}"))
 
 
-def grounding_source_text(instruction: str, inventory: str) -> str:
-    """The VG input: `find the object: inventory: X. <<commander>> ...`."""
-    return format_instruction(GROUNDING_PROMPT.format(caption=f"Inventory: {inventory}. <<commander>> {instruction}"))
+def grounding_source_text(instruction: str, inventory: str, prompt: str = GROUNDING_PROMPT) -> str:
+    """The VG input: `find the object: inventory: X. <<commander>> ...` (or another of GROUNDING_PROMPTS)."""
+    return format_instruction(prompt.format(caption=f"Inventory: {inventory}. <<commander>> {instruction}"))
 
 
 def choose_clarification(instance: SimBotInstance, rng: np.random.Generator | None) -> ClarificationQA | None:
@@ -329,7 +342,8 @@ def format_action_execution(
 
     `action_frames[i]` are the frames (colour images) of action i. With `shuffle_objects` the
     regions of every frame are permuted before numbering, and the target names the region's new
-    visual token. `rng` also picks among several necessary clarifications.
+    visual token. `rng` also picks among several necessary clarifications and draws the prompt
+    (ACTION_PROMPTS; the first without it).
     """
     iid = instance.instance_id
     if len(action_frames) != len(instance.actions):
@@ -341,9 +355,9 @@ def format_action_execution(
     ]
     frames = _shuffled(frames, rng, shuffle_objects)
     last = instance.actions[-1]
-    source = action_source_text(
-        instance.instruction, inventory_name(last, names), choose_clarification(instance, rng), instance_id=iid
-    )
+    clarification = choose_clarification(instance, rng)
+    prompt = draw_prompt(ACTION_PROMPTS, rng)  # the last draw: the example's other draws stay as they were
+    source = action_source_text(instance.instruction, inventory_name(last, names), clarification, instance_id=iid, prompt=prompt)
     target = action_target_text(instance, frames, names)
     separator_id = tokenizer.token_to_id(".")
     target_ids = tokenizer.encode(target, max_length=max_target_tokens)
@@ -426,7 +440,8 @@ def format_visual_grounding(
 
     Target: `<frame_token_1> <vis_token_n> <stop>.` or `no {object} <stop>.`. With probability
     `negative_proba` (needs `rng`) a positive becomes a negative: the frame is swapped for one
-    of `negative_pool` that has no region of the object's class.
+    of `negative_pool` that has no region of the object's class. `rng` draws the prompt
+    (GROUNDING_PROMPTS; the first without it).
     """
     iid = instance.instance_id
     action = instance.actions[-1]
@@ -444,7 +459,7 @@ def format_visual_grounding(
     else:
         target = f"{vocabulary.frame_token(1)} {vocabulary.vis_token(region + 1)} {vocabulary.STOP_TOKEN}."
     target = target.lower()
-    source = grounding_source_text(instance.instruction, inventory_name(action, names))
+    source = grounding_source_text(instance.instruction, inventory_name(action, names), draw_prompt(GROUNDING_PROMPTS, rng))
     encoded = _encoded(
         visual_arrays([frame], instance_id=iid),
         tokenizer.encode(source, max_length=max_text_tokens),
@@ -706,9 +721,11 @@ def downstream_settings(**overrides) -> dict:
 
 __all__ = [
     "ACTION_PROMPT",
+    "ACTION_PROMPTS",
     "ACTION_TASK",
     "DownstreamExample",
     "GROUNDING_PROMPT",
+    "GROUNDING_PROMPTS",
     "GROUNDING_TASK",
     "IOU_THRESHOLD",
     "MAX_TEXT_TOKENS",
@@ -722,6 +739,7 @@ __all__ = [
     "box_ious",
     "choose_clarification",
     "downstream_settings",
+    "draw_prompt",
     "example_weights",
     "clarification_text",
     "format_action_execution",

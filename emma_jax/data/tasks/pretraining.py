@@ -115,7 +115,10 @@ class TaskOutput:
     """One task example before tokenization.
 
     `referenced_objects` are the rows of `visual.object_*` whose visual tokens the source and
-    target texts contain, in order of appearance (source first).
+    target texts contain, in order of appearance (source first). `references` are what a
+    generation metric scores against beyond the target: all answers of a VQA question
+    ("answers"), all captions of the image ("captions", with the image's id: "image"), a grounded
+    region's annotated box ("box").
     """
 
     task: str
@@ -124,6 +127,7 @@ class TaskOutput:
     target_text: str
     visual: VisualInputs
     referenced_objects: tuple[int, ...] = ()
+    references: Mapping[str, object] = dataclasses.field(default_factory=dict)
 
 
 def visual_inputs(instance: Instance) -> VisualInputs:
@@ -173,8 +177,8 @@ def _vis_token(visual: VisualInputs, row: int) -> str:
     return vocabulary.vis_token(int(visual.visual_token_ids[row]) - vocabulary.FIRST_VIS_TOKEN_ID + 1)
 
 
-def _output(task: str, instance: Instance, source: str, target: str, refs: tuple[int, ...] = ()) -> TaskOutput:
-    return TaskOutput(task, instance.instance_id, source, target, visual_inputs(instance), refs)
+def _output(task: str, instance: Instance, source: str, target: str, references: Mapping[str, object] | None = None) -> TaskOutput:
+    return TaskOutput(task, instance.instance_id, source, target, visual_inputs(instance), references=references or {})
 
 
 # ----------------------------------------------------------------------------- task items
@@ -265,14 +269,15 @@ def captioning(
     instance: Instance, rng: np.random.Generator, index: int = 0, config: TaskConfig = TaskConfig()
 ) -> TaskOutput:
     """Caption `index` as the target of a captioning prompt."""
-    return _output("captioning", instance, _template("captioning", rng), instance.captions[index])
+    references = {"captions": tuple(instance.captions), "image": instance.instance_id}
+    return _output("captioning", instance, _template("captioning", rng), instance.captions[index], references)
 
 
 def vqa(instance: Instance, rng: np.random.Generator, index: int = 0, config: TaskConfig = TaskConfig()) -> TaskOutput:
     """QA pair `index`: the question in a prompt, one of its answers (uniformly) as the target."""
     qa = instance.qa_pairs[index]
     answer = qa.answers[int(rng.integers(len(qa.answers)))]
-    return _output("vqa", instance, _template("vqa", rng).format(question=qa.question), answer)
+    return _output("vqa", instance, _template("vqa", rng).format(question=qa.question), answer, {"answers": qa.answers})
 
 
 def matched_regions(instance: Instance, visual: VisualInputs, threshold: float) -> list[tuple[int, int]]:
@@ -303,7 +308,8 @@ def visual_grounding(
         return None
     region, row, visual = picked
     source = _template("visual_grounding", rng).format(caption=region.caption)
-    return TaskOutput("visual_grounding", instance.instance_id, source, _vis_token(visual, row), visual, (row,))
+    target, box = _vis_token(visual, row), {"box": tuple(region.box)}
+    return TaskOutput("visual_grounding", instance.instance_id, source, target, visual, (row,), references=box)
 
 
 def dense_captioning(
@@ -433,4 +439,5 @@ def encode_task_output(
         language_token_ids=source,
         target_token_ids=target,
         task=output.task,
+        references=output.references,
     )
