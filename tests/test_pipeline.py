@@ -203,7 +203,7 @@ def test_ordered_shards_are_disjoint_and_cover_the_split(dataset, example_fn):
                 continue
             request, instance = share[row], instances[share[row].record]
             if request.task == "captioning":
-                assert refs == {"captions": tuple(instance.captions)}
+                assert refs == {"captions": tuple(instance.captions), "image": instance.instance_id}
             else:
                 assert refs == {"answers": instance.qa_pairs[request.item].answers}
 

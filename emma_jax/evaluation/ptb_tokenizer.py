@@ -87,7 +87,7 @@ def _word(core: str) -> list[str]:
         return list(_SPLIT_WORDS[core.lower()])
     pieces = [p for p in _INNER.split(core) if p]
     if len(pieces) > 1:
-        return [t for p in pieces for t in _word(p)] if pieces != [core] else [core]
+        return [t for p in pieces for t in _word(p)]
     if "'n'" in core.lower() and not _NUMBER.match(core):
         head, _, rest = core.partition("'n'")
         return _word(head) + ["'n'"] + _word(rest)
@@ -98,8 +98,7 @@ def _word(core: str) -> list[str]:
 
 
 def _chunk_tokens(chunk: str) -> list[str]:
-    if chunk.lower() in _SPLIT_WORDS:
-        return list(_SPLIT_WORDS[chunk.lower()])
+    """The tokens of one whitespace-separated chunk: leading and trailing punctuation, then the word."""
     head, chunk = _leading(chunk)
     core, tail = _trailing(chunk)
     tokens = head + _word(core) + tail
