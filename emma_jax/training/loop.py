@@ -85,9 +85,7 @@ def make_datasets(
     )
     rows = parallel.process_rows(shape.batch_size)
     train = SyntheticBatches(synthetic_examples(d.num_examples, shape, seed=d.seed, **kw), shape, rows)
-    val_pool = synthetic_examples(d.num_validation_examples, shape, seed=d.seed + 1, **kw)
-    size = shape.batch_size  # each validation example once; the last batch is topped up with filler rows
-    val = [collate(val_pool[k : k + size], shape) for k in range(0, len(val_pool), size)]
+    val = evaluate.batches_from_examples(synthetic_examples(d.num_validation_examples, shape, seed=d.seed + 1, **kw), shape)
     return train, EvalBatches.unreferenced([{name: array[rows] for name, array in batch.items()} for batch in val])
 
 

@@ -26,6 +26,7 @@ from emma_jax.data.sources.nlvr2 import read_nlvr2_db
 from emma_jax.data.tasks import nlvr2
 from emma_jax.data.tasks.pretraining import LengthLimits
 from emma_jax.data.tokenizer import load_tokenizer
+from emma_jax.evaluation.evaluate import batches_from_examples
 from emma_jax.training.pretraining_data import split_text, workdir_tokenizer
 
 logger = logging.getLogger(__name__)
@@ -105,11 +106,9 @@ def nlvr2_datasets(config: ml_collections.ConfigDict, workdir: str, rows: slice)
     # original draws again each epoch); validation uses the first prompt.
     stream = Nlvr2Batches(encode(train, np.random.default_rng([d.seed, 1])), shape, rows, d.seed)
     examples = encode(valid, None)
-    batches, references = [], []
-    for k in range(0, len(examples), batch_size):
-        chunk = examples[k : k + batch_size]
-        batches.append({name: array[rows] for name, array in collate(chunk, shape).items()})
-        references.append(([dict(e.references) for e in chunk] + [{}] * (batch_size - len(chunk)))[rows])
+    batches = [{name: array[rows] for name, array in batch.items()} for batch in batches_from_examples(examples, shape)]
+    padded = [dict(e.references) for e in examples] + [{}] * (-len(examples) % batch_size)
+    references = [padded[k : k + batch_size][rows] for k in range(0, len(padded), batch_size)]
     logger.info("NLVR2 data (%s): %d training and %d validation examples, %d validation batches",
                 d.source, len(train), len(valid), len(batches))  # fmt: skip
     return stream, EvalBatches(batches, references)
