@@ -33,6 +33,7 @@ from emma_jax.data.sources.simbot import (
     SimBotInstance,
     object_box,
 )
+from emma_jax.data.tasks.regions import match_boxes, visual_inputs
 
 IOU_THRESHOLD = 0.5  # a region matches an object box when IoU > 0.5 (strictly)
 MAX_TEXT_TOKENS = 64  # the API tokenizer's model_max_length (reference §4)
@@ -143,26 +144,10 @@ def choose_clarification(instance: SimBotInstance, rng: np.random.Generator | No
 
 # --- regions ------------------------------------------------------------------------------
 
-def _area(boxes: np.ndarray) -> np.ndarray:
-    return (boxes[..., 2] - boxes[..., 0]) * (boxes[..., 3] - boxes[..., 1])
-
-
-def box_ious(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of one xyxy box with each of (N, 4) boxes; 0 where they do not intersect."""
-    low = np.maximum(box[:2], boxes[:, :2])
-    high = np.minimum(box[2:], boxes[:, 2:])
-    inter = np.prod(np.clip(high - low, 0, None), axis=-1)
-    union = _area(box) + _area(boxes) - inter
-    return np.where(inter > 0, inter / np.where(union > 0, union, 1), 0.0)
-
-
 def match_region(box: np.ndarray, frame: Frame, threshold: float = IOU_THRESHOLD) -> int | None:
     """Index of the frame's region with the highest IoU with `box` if that IoU > threshold."""
-    if not frame.num_regions:
-        return None
-    ious = box_ious(np.asarray(box, np.float64), np.asarray(frame.boxes, np.float64))
-    best = int(np.argmax(ious))
-    return best if ious[best] > threshold else None
+    (best,), (matched,) = match_boxes(box, frame.boxes, threshold)
+    return int(best) if matched else None
 
 
 def shuffle_regions(frame: Frame, rng: np.random.Generator) -> Frame:
@@ -192,26 +177,11 @@ def sample_negative_frame(
 
 
 def visual_arrays(frames: Sequence[Frame], *, instance_id: str) -> dict[str, np.ndarray]:
-    """Scene and object arrays of `frames`: frame k is `<frame_token_k>`, regions `<vis_token_1..>`."""
-    if not frames:
-        raise InvalidSimBotInstanceError(f"instance {instance_id}: no frames")
-    for k, frame in enumerate(frames, 1):
-        if frame.num_regions > vocabulary.NUM_VIS_TOKENS:
-            raise InvalidSimBotInstanceError(
-                f"instance {instance_id}: frame {k} has {frame.num_regions} regions, more than "
-                f"the {vocabulary.NUM_VIS_TOKENS} visual tokens"
-            )
-    counts = [f.num_regions for f in frames]
-    frame_ids = [vocabulary.frame_token_id(k) for k in range(1, len(frames) + 1)]
-    return {
-        "scene_features": np.stack([f.scene_features for f in frames]).astype(np.float32),
-        "scene_coordinates": np.tile(np.array([0, 0, 1, 1], np.float32), (len(frames), 1)),
-        "scene_frame_tokens": np.array(frame_ids, np.int32),
-        "object_features": np.concatenate([f.region_features for f in frames]).astype(np.float32),
-        "object_coordinates": np.concatenate([f.boxes for f in frames]).astype(np.float32),
-        "object_frame_tokens": np.concatenate([np.full(c, t, np.int32) for c, t in zip(counts, frame_ids)]),
-        "visual_token_ids": np.concatenate([vocabulary.FIRST_VIS_TOKEN_ID + np.arange(c, dtype=np.int32) for c in counts]),
-    }
+    """Scene and object arrays of `frames` (`regions.visual_inputs`); bad frames name the instance."""
+    try:
+        return visual_inputs(frames, item=f"instance {instance_id}").arrays()
+    except ValueError as error:
+        raise InvalidSimBotInstanceError(str(error)) from None
 
 
 def _select_frame(frames: Sequence[Frame], index: int, *, instance_id: str, action: SimBotAction) -> Frame:
@@ -736,7 +706,6 @@ __all__ = [
     "action_prefixes",
     "action_source_text",
     "action_target_text",
-    "box_ious",
     "choose_clarification",
     "downstream_settings",
     "draw_prompt",

@@ -20,8 +20,8 @@ import numpy as np
 from emma_jax.data import synthetic
 from emma_jax.data.batch import EncodedExample
 from emma_jax.data.instances import Frame
-from emma_jax.data.tasks.downstream import visual_arrays
 from emma_jax.data.tasks.pretraining import TEMPLATES, LengthLimits, TextEncoder
+from emma_jax.data.tasks.regions import visual_inputs
 
 TASK = "nlvr2"
 # The generated stand-in's labels, spelled as ITM's targets (so pretraining's ITM carries over);
@@ -70,7 +70,7 @@ def nlvr2_example(
     source = tokenizer.encode(source_text(instance, rng, task_prefix=task_prefix), max_length=limits.max_text_tokens)
     target = tokenizer.encode(instance.label.rstrip(), max_length=limits.max_target_tokens)
     return EncodedExample(
-        **visual_arrays(instance.frames, instance_id=instance.identifier),
+        **visual_inputs(instance.frames, item=f"NLVR2 example {instance.identifier!r}").arrays(),
         language_token_ids=np.asarray(source, np.int32),
         target_token_ids=np.asarray(target, np.int32),
         task=TASK,

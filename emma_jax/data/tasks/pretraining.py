@@ -31,6 +31,7 @@ import numpy as np
 from emma_jax import vocabulary
 from emma_jax.data.batch import PRETRAINING_TASK_NAMES, EncodedExample
 from emma_jax.data.instances import Instance, Region
+from emma_jax.data.tasks.regions import VisualInputs, match_boxes, visual_inputs
 
 _MASK = vocabulary.SPECIAL_TOKENS[vocabulary.MASK_ID]
 
@@ -98,19 +99,6 @@ class TaskConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class VisualInputs:
-    """The encoder's visual inputs of an instance: F scene tokens, then N region tokens."""
-
-    scene_features: np.ndarray  # (F, 1024) float32
-    scene_coordinates: np.ndarray  # (F, 4) float32, always [0, 0, 1, 1]
-    scene_frame_tokens: np.ndarray  # (F,) int32, <frame_token_k> of frame k
-    object_features: np.ndarray  # (N, 2048) float32, frames concatenated
-    object_coordinates: np.ndarray  # (N, 4) float32, normalised xyxy
-    object_frame_tokens: np.ndarray  # (N,) int32
-    visual_token_ids: np.ndarray  # (N,) int32, <vis_token_n>, n restarting at 1 every frame
-
-
-@dataclasses.dataclass(frozen=True)
 class TaskOutput:
     """One task example before tokenization.
 
@@ -130,47 +118,13 @@ class TaskOutput:
     references: Mapping[str, object] = dataclasses.field(default_factory=dict)
 
 
-def visual_inputs(instance: Instance) -> VisualInputs:
-    """Frame features -> encoder visual inputs, as the original's `prepare_emma_visual_features`."""
-    frames = instance.frames
-    counts = [frame.num_regions for frame in frames]
-    frame_ids = np.array([vocabulary.frame_token_id(k + 1) for k in range(len(frames))], np.int32)
-    return VisualInputs(
-        scene_features=np.stack([f.scene_features for f in frames]).astype(np.float32),
-        scene_coordinates=np.tile(np.array([0, 0, 1, 1], np.float32), (len(frames), 1)),
-        scene_frame_tokens=frame_ids,
-        object_features=np.concatenate([f.region_features for f in frames]).astype(np.float32),
-        object_coordinates=np.concatenate([f.boxes for f in frames]).astype(np.float32),
-        object_frame_tokens=np.repeat(frame_ids, counts),
-        visual_token_ids=np.concatenate([vocabulary.FIRST_VIS_TOKEN_ID + np.arange(n, dtype=np.int32) for n in counts]),
-    )
-
-
-def pairwise_iou(boxes1: np.ndarray, boxes2: np.ndarray) -> np.ndarray:
-    """IoU of every pair of xyxy boxes, (M, 4) x (N, 4) -> (M, N); 0 where they do not overlap."""
-    boxes1, boxes2 = np.asarray(boxes1, np.float64), np.asarray(boxes2, np.float64)
-    top_left = np.maximum(boxes1[:, None, :2], boxes2[None, :, :2])
-    bottom_right = np.minimum(boxes1[:, None, 2:], boxes2[None, :, 2:])
-    inter = np.prod(np.clip(bottom_right - top_left, 0, None), axis=-1)
-    area1 = np.prod(boxes1[:, 2:] - boxes1[:, :2], axis=-1)
-    area2 = np.prod(boxes2[:, 2:] - boxes2[:, :2], axis=-1)
-    union = area1[:, None] + area2[None, :] - inter
-    return np.where(inter > 0, inter / np.where(union > 0, union, 1), 0.0)
-
-
-def match_boxes(annotated: np.ndarray, detected: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """For each annotated box, the detected box of highest IoU and whether that IoU > threshold."""
-    annotated = np.asarray(annotated, np.float64).reshape(-1, 4)
-    if not len(annotated):
-        return np.zeros(0, np.int64), np.zeros(0, bool)
-    ious = pairwise_iou(annotated, detected)
-    best = np.argmax(ious, axis=1)
-    return best, ious[np.arange(len(annotated)), best] > threshold
-
-
 def _template(task: str, rng: np.random.Generator) -> str:
     options = TEMPLATES[task]
     return options[int(rng.integers(len(options)))]
+
+
+def _visual(instance: Instance) -> VisualInputs:
+    return visual_inputs(instance.frames, item=f"instance {instance.instance_id!r}")
 
 
 def _vis_token(visual: VisualInputs, row: int) -> str:
@@ -178,7 +132,7 @@ def _vis_token(visual: VisualInputs, row: int) -> str:
 
 
 def _output(task: str, instance: Instance, source: str, target: str, references: Mapping[str, object] | None = None) -> TaskOutput:
-    return TaskOutput(task, instance.instance_id, source, target, visual_inputs(instance), references=references or {})
+    return TaskOutput(task, instance.instance_id, source, target, _visual(instance), references=references or {})
 
 
 # ----------------------------------------------------------------------------- task items
@@ -291,7 +245,7 @@ def _pick_region(
     instance: Instance, rng: np.random.Generator, config: TaskConfig
 ) -> tuple[Region, int, VisualInputs] | None:
     """A random matched region, its object row, and the instance's visual inputs."""
-    visual = visual_inputs(instance)
+    visual = _visual(instance)
     candidates = matched_regions(instance, visual, config.match_threshold)
     if not candidates:
         return None
@@ -336,7 +290,7 @@ def relation_detection(
     instance: Instance, rng: np.random.Generator, index: int = 0, config: TaskConfig = TaskConfig()
 ) -> TaskOutput | None:
     """Visual tokens of a random relation's subject and object -> "attrs subject predicate attrs object"."""
-    visual = visual_inputs(instance)
+    visual = _visual(instance)
     boxes = np.array([obj.box for obj in instance.objects]).reshape(-1, 4)
     rows, ok = match_boxes(boxes, visual.object_coordinates, config.match_threshold)
     candidates = [rel for rel in instance.relations if ok[rel.subject] and ok[rel.object]]
@@ -427,15 +381,8 @@ def encode_task_output(
             f"{output.task} example of instance {output.instance_id!r}: truncation to {limits} drops "
             f"referenced visual tokens {sorted(referenced - kept)}"
         )
-    visual = output.visual
     return EncodedExample(
-        scene_features=visual.scene_features,
-        scene_coordinates=visual.scene_coordinates,
-        scene_frame_tokens=visual.scene_frame_tokens,
-        object_features=visual.object_features,
-        object_coordinates=visual.object_coordinates,
-        object_frame_tokens=visual.object_frame_tokens,
-        visual_token_ids=visual.visual_token_ids,
+        **output.visual.arrays(),
         language_token_ids=source,
         target_token_ids=target,
         task=output.task,
