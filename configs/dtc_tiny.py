@@ -1,6 +1,6 @@
 """A tiny DTC fine-tune (CR, AE and VG in one model) on generated SimBot instructions: 1500
-steps of emma-mini, the quick run's model, in about six minutes on a 2-core CPU (measured: 361 s
-with nothing else running, then 18 s for launch/eval.py; docs/downstream.md has its scores):
+steps of emma-mini, the quick run's model, in about five minutes on a 2-core CPU (measured: 282 s
+with nothing else running, then 14 s for launch/eval.py; docs/downstream.md has its scores):
 
     python launch/pretrain.py --config=configs/dtc_tiny.py --workdir=runs/dtc_tiny
 

@@ -5,11 +5,13 @@
     python launch/eval.py --config=configs/tiny.py --checkpoint=runs/tiny
 
 The dataset (256 training and 32 validation instances, emma_jax.data.synthetic) is generated
-deterministically from `data.seed`: coloured objects whose region features follow from their
-noun and colour, with captions, questions, region descriptions and scene graphs that follow
-from those facts and the boxes, so the model has something to learn. A small sentencepiece
-tokenizer is trained on its text; all seven pretraining tasks are mixed by the capped
-temperature sampler. The validation split is decoded and scored at steps 600 and 1200.
+deterministically from `data.seed`: two to four coloured objects a frame, whose region features
+follow from their noun and colour, with captions, questions, region descriptions and scene
+graphs that follow from those facts and the boxes, so the model has something to learn. A small
+sentencepiece tokenizer is trained on its text; all seven pretraining tasks are mixed by the
+capped temperature sampler, 1000 steps of 16 examples. The validation split is decoded and
+scored at steps 500 and 1000; docs/training.md ("The quick run") has the figures and how these
+settings were chosen.
 """
 
 from emma_jax.training.run_config import default_config
@@ -21,14 +23,14 @@ def get_config():
     config.data.source = "generated"
     config.data.num_examples = 256
     config.data.num_validation_examples = 32
-    config.data.objects_per_frame = 8
+    config.data.objects_per_frame = 4
     config.data.text_length = 32
     config.data.target_length = 16
-    config.train.batch_size = 8
-    config.train.num_steps = 1200
+    config.train.batch_size = 16
+    config.train.num_steps = 1000
     config.train.log_every = 100
-    config.train.eval_every = 600
-    config.train.checkpoint_every = 600
+    config.train.eval_every = 500
+    config.train.checkpoint_every = 500
     config.eval.generation = True
     config.optimizer.peak_learning_rate = 1e-3
     config.optimizer.warmup_steps = 0.1

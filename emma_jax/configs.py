@@ -202,6 +202,9 @@ EMMA_MINI = EMMA_SMALL.replace(
     max_decoder_position_embeddings=64,
     attention_window=(128,) * 2,
     dropout=0.0,
+    # ~1/sqrt(d_model). BART's 0.02 suits d_model 768; at 128 it left the quick run's captioning at
+    # half and VQA at its majority answer after the same steps (docs/training.md, "The quick run").
+    init_std=0.088,
 )
 
 PRESETS: dict[str, EmmaConfig] = {

@@ -17,14 +17,16 @@ from emma_jax.training.report import PLOT_FILE
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
-STEPS, LOG_EVERY = 1200, 100  # configs/tiny.py
-# The README's "after the quick run" figures that hold across machines (measured: 1.30, 0.52,
-# 0.22), each with a margin below. ITM and grounding are at their majority answer's level
-# (0.625, 0.34) and flip with the machine's rounding, so for them the test checks the form.
+STEPS, LOG_EVERY = 1000, 100  # configs/tiny.py
+# The README's "after the quick run" figures, each with a margin below what was measured (5.44,
+# 1.99, 0.59, 0.61; VQA's majority answer scores 0.22, MLM and CIDEr start at 0). ITM (0.69 vs
+# 0.56 for always "true") and grounding (at the 0.375 of always <vis_token_1>) are too near their
+# chance level to hold across machines' rounding, so for them the test checks the form.
 FLOORS = {
-    ("captioning", "cider"): 1.0,
-    ("dense_captioning", "cider"): 0.3,
-    ("vqa", "accuracy"): 0.1,
+    ("captioning", "cider"): 3.0,
+    ("dense_captioning", "cider"): 1.0,
+    ("vqa", "accuracy"): 0.4,
+    ("mlm", "exact_match"): 0.4,
 }
 FORMS = {"itm": r"(true|false)", "visual_grounding": r"<vis_token_\d+>", "captioning": r"a \w+ \w+ (left|right) of a \w+ \w+"}
 
