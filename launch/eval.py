@@ -58,7 +58,7 @@ def main(argv) -> None:
     from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import evaluate
     from emma_jax.model import Emma, check_params
-    from emma_jax.training import checkpoints, loop
+    from emma_jax.training import checkpoints, inputs
     from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
     from emma_jax.training.pretraining_data import run_tokenizer
     from emma_jax.training.run_config import model_config
@@ -77,7 +77,7 @@ def main(argv) -> None:
         report, decoding_config = _downstream_report(config, model, params, run_dir, step)
     else:
         decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
-        train, validation = loop.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
+        train, validation = inputs.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
         train.close()
         variant = vocabulary.variant_for_size(model_cfg.vocab_size)
         tokenizer = load_tokenizer(_TOKENIZER.value, variant) if _TOKENIZER.value else run_tokenizer(config, run_dir, variant)

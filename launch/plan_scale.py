@@ -35,14 +35,14 @@ SLICES = (
 def step_flops(config, frames: int, batch_size: int) -> float:
     """FLOPs of one compiled train step of the run config at `frames` frames and `batch_size`."""
     from emma_jax.data.batch import BatchShape, synthetic_batch
-    from emma_jax.training import loop
+    from emma_jax.training import components
 
     config = config.copy_and_resolve_references()
     with config.unlocked():
         config.train.batch_size = batch_size
         config.parallel.update(data=1, model=1)
         config.model.update(scan_layers=False, remat=False)
-    setup = loop.build(config)
+    setup = components.build(config)
     d = config.data
     shape = BatchShape(batch_size, frames, frames * d.objects_per_frame, d.text_length, d.target_length)
     batch = setup.to_device(synthetic_batch(shape, objects_per_frame=d.objects_per_frame, vocab_size=setup.model_config.vocab_size))

@@ -14,7 +14,7 @@ from emma_jax.evaluation import decoding
 from emma_jax.model import Emma
 from emma_jax.model.attention import BANDED_FROM_LENGTH, resolve_impl
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
-from emma_jax.training import loop
+from emma_jax.training import components
 from emma_jax.training.run_config import default_config, validate
 from emma_jax.training.state import init_params, model_inputs
 from emma_jax.training.step import eval_step
@@ -78,7 +78,7 @@ def test_the_run_config_refuses_an_unknown_impl():
 
 @pytest.mark.parametrize("temporal", [False, True], ids=["2d_masks", "3d_masks"])
 def test_every_impl_gives_the_same_losses_and_logits(temporal):
-    models = {impl: loop.build_model(run_config(impl))[0] for impl in ("dense", "banded", "auto")}
+    models = {impl: components.build_model(run_config(impl))[0] for impl in ("dense", "banded", "auto")}
     batch = trajectory_batch(temporal, models["dense"].config.vocab_size)
     assert SHAPE.encoder_length >= BANDED_FROM_LENGTH  # auto runs banded here
     params = init_params(models["dense"], batch, jax.random.PRNGKey(0))
@@ -91,14 +91,14 @@ def test_every_impl_gives_the_same_losses_and_logits(temporal):
         for a, b in zip(jax.tree.leaves(losses[impl]), jax.tree.leaves(losses["dense"])):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
     # The check has teeth: these encoder states depend on the window.
-    narrow = loop.build_model(run_config("dense", windows=(8, 8)))[0]
+    narrow = components.build_model(run_config("dense", windows=(8, 8)))[0]
     assert np.abs(encoder_states(narrow, params, batch) - states["dense"]).max() > 1e-3  # 50x the tolerance
 
 
 def test_scanned_layers_and_decoding_agree_across_impls():
     """Scanned layers sharing one window run banded under auto; greedy decoding (the encoder pass
     the agent and launch/eval.py use) gives the same tokens."""
-    models = {impl: loop.build_model(run_config(impl, scan_layers=True, windows=(32, 32)))[0] for impl in ("dense", "auto")}
+    models = {impl: components.build_model(run_config(impl, scan_layers=True, windows=(32, 32)))[0] for impl in ("dense", "auto")}
     batch = trajectory_batch(False, models["dense"].config.vocab_size)
     params = init_params(models["dense"], batch, jax.random.PRNGKey(1))
     config = decoding.DecodingConfig(max_length=6, min_length=6)

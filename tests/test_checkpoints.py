@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from emma_jax.training import checkpoints, loop
+from emma_jax.training import checkpoints, components, inputs, loop
 from emma_jax.training.run_config import default_config
 
 
@@ -39,8 +39,8 @@ def saved(tmp_path_factory):
     """A fresh emma state (mesh data=8, fsdp) saved at steps 1..4 with keep=2."""
     directory = tmp_path_factory.mktemp("ckpt")
     config = _config(rules="fsdp")
-    setup = loop.build(config)
-    state = loop.initial_state(setup, seed=0)
+    setup = components.build(config)
+    state = components.initial_state(setup, seed=0)
     checkpointer = checkpoints.Checkpointer(directory, keep=2)
     for step in range(1, 5):
         state = state.replace(step=state.step * 0 + step)
@@ -60,7 +60,7 @@ def test_round_trip_keeps_the_last_k(saved):
 
 def test_restore_onto_another_mesh(saved):
     directory, state, _ = saved
-    other = loop.build(_config(data=4, model=2, rules="fsdp_tensor_parallel"))
+    other = components.build(_config(data=4, model=2, rules="fsdp_tensor_parallel"))
     restored = checkpoints.Checkpointer(directory).restore(other.abstract_state)
     table = restored.state.params["word_embeddings"]["embedding"]
     assert table.sharding.spec == jax.sharding.PartitionSpec("model", "data")
@@ -70,15 +70,15 @@ def test_restore_onto_another_mesh(saved):
 
 def test_restore_onto_fewer_devices_and_into_pmap(saved):
     directory, state, _ = saved
-    two = loop.build(_config(data=2), devices=jax.devices()[:2])
+    two = components.build(_config(data=2), devices=jax.devices()[:2])
     restored = checkpoints.Checkpointer(directory).restore(two.abstract_state)
     assert restored.state.params["word_embeddings"]["embedding"].sharding.mesh.shape == {"data": 2, "model": 1}
     _assert_trees_equal(_host(restored.state), state)
-    pmapped = loop.build(_config(mode="pmap"))
-    restored = checkpoints.Checkpointer(directory).restore(loop.restore_target(pmapped))
-    replicated = loop.device_state(pmapped, restored.state)
+    pmapped = components.build(_config(mode="pmap"))
+    restored = checkpoints.Checkpointer(directory).restore(components.restore_target(pmapped))
+    replicated = components.device_state(pmapped, restored.state)
     assert replicated.params["final_logits_bias"].shape == (8, 10256)
-    _assert_trees_equal(_host(loop.host_state(pmapped, replicated)), state)
+    _assert_trees_equal(_host(components.host_state(pmapped, replicated)), state)
 
 
 def _broken_copy(directory, tmp_path):
@@ -128,7 +128,7 @@ def test_a_step_of_another_model_is_an_error_not_a_corrupt_step(saved, tmp_path)
     directory, state, _ = saved
     other = _config()  # one more encoder layer
     other.model.overrides = {**other.model.overrides, "encoder_layers": 2, "attention_window": [128, 128]}
-    wider = loop.build(other)
+    wider = components.build(other)
     with pytest.raises(checkpoints.CheckpointShapeError, match=r"step 4 .* another model's parameters \(encoder/layers/.*saved \(1,"):
         checkpoints.Checkpointer(directory).restore(wider.abstract_state, set_aside_unreadable=True)
     assert sorted(os.listdir(directory)) == ["3", "4"]
@@ -153,7 +153,7 @@ def test_load_params_strips_vocabulary_padding_and_unstacks_layers(saved):
 
 
 def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    clean = loop.SyntheticBatches.batch
+    clean = inputs.SyntheticBatches.batch
 
     def poisoned(self, k):
         batch = clean(self, k)
@@ -161,7 +161,7 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_pat
             batch["scene_features"][0, 0, 0] = np.nan
         return batch
 
-    monkeypatch.setattr(loop.SyntheticBatches, "batch", poisoned)
+    monkeypatch.setattr(inputs.SyntheticBatches, "batch", poisoned)
     with pytest.raises(loop.NonFiniteLossError, match=r"not finite at step 5; stopping\. Last good checkpoint: step 4"):
         loop.train(_config(num_steps=8), str(tmp_path))
     assert checkpoints.Checkpointer(tmp_path / "checkpoints").complete_steps() == [2, 4]

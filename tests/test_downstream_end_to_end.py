@@ -24,7 +24,7 @@ from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import load_tokenizer
 from emma_jax.evaluation import decoding
 from emma_jax.evaluation import downstream as ev
-from emma_jax.training import loop
+from emma_jax.training import components
 from emma_jax.training.optimizer import make_optimizer
 from emma_jax.training.run_config import default_config, optimizer_config
 from emma_jax.training.step import train_step
@@ -75,9 +75,9 @@ def test_tiny_finetune_beats_chance(fixtures_dir):
     config.model.overrides = MODEL
     config.train.num_steps = STEPS
     config.optimizer.peak_learning_rate = LEARNING_RATE
-    model, model_cfg = loop.build_model(config)
+    model, model_cfg = components.build_model(config)
     optimizer = make_optimizer(optimizer_config(config, model_cfg.vocab_size))
-    state = jax.jit(loop.init_state_fn(model, optimizer.tx))(jax.random.PRNGKey(0))
+    state = jax.jit(components.init_state_fn(model, optimizer.tx))(jax.random.PRNGKey(0))
     step = jax.jit(
         functools.partial(train_step, model=model, optimizer=optimizer, label_smoothing=LABEL_SMOOTHING, grad_accum_steps=1),
         donate_argnums=(0,),

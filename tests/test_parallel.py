@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
-from emma_jax.training import loop, parallel
+from emma_jax.training import components, inputs, parallel
 from emma_jax.training.run_config import default_config
 
 STEPS = 2
@@ -25,14 +25,14 @@ def _config(mode="jit", data=-1, model=1, rules="data_parallel"):
 
 def _run(config, devices=None):
     """Losses and final params (host numpy) of STEPS steps."""
-    setup = loop.build(config, devices)
-    state = loop.initial_state(setup, config.train.seed)
-    data, _ = loop.make_datasets(config, setup.model_config)
+    setup = components.build(config, devices)
+    state = components.initial_state(setup, config.train.seed)
+    data, _ = inputs.make_datasets(config, setup.model_config)
     losses = []
     for _ in range(STEPS):
         state, metrics = setup.step_fn(state, setup.to_device(next(data)))
         losses.append(float(np.asarray(metrics["loss"]).reshape(-1)[0]))
-    return losses, jax.device_get(loop.host_state(setup, state).params), setup
+    return losses, jax.device_get(components.host_state(setup, state).params), setup
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_same_loss_and_params_as_one_device(one_device, variant):
 
 def test_mesh_rules_shard_parameters(one_device):
     _, _, _ = one_device
-    setup = loop.build(_config(data=4, model=2, rules="fsdp_tensor_parallel"))
+    setup = components.build(_config(data=4, model=2, rules="fsdp_tensor_parallel"))
     params = setup.state_shardings.params
     assert params["word_embeddings"]["embedding"].spec == P("model", "data")
     mu = setup.state_shardings.opt_state
@@ -91,4 +91,4 @@ def test_batch_not_divisible_by_data_parallel_size_fails_at_build():
     config = _config(data=8)
     config.train.batch_size = 12
     with pytest.raises(ValueError, match="batch_size 12 is not divisible by data-parallel size 8"):
-        loop.build(config)
+        components.build(config)

@@ -9,7 +9,7 @@ from emma_jax import vocabulary
 from emma_jax.configs import EMMA_TINY
 from emma_jax.model import Emma, init_variables
 from emma_jax.model import params as model_params
-from emma_jax.training import loop
+from emma_jax.training import components
 from emma_jax.training.run_config import default_config
 
 SMALL = dict(d_model=16, encoder_ffn_dim=32, decoder_ffn_dim=32)
@@ -77,8 +77,8 @@ def test_the_loops_init_moves_rows_by_token(tmp_path):
     """--init_checkpoint from an action run into the combined preset: <stop> keeps its trained row,
     <act> (action's <stop> id) gets a fresh one."""
     action, action_config = tiny_params("action", seed=1)
-    setup = loop.build(_run_config("emma-tiny-combined"))
-    state = loop.with_init_params(setup, loop.initial_state(setup, 0), loop.InitParams(action, action_config, "action run"), seed=0)
+    setup = components.build(_run_config("emma-tiny-combined"))
+    state = components.with_init_params(setup, components.initial_state(setup, 0), components.InitParams(action, action_config, "action run"), seed=0)
     table = np.asarray(model_params.unstack_layers(jax.device_get(state.params))["word_embeddings"]["embedding"])
     source = action["word_embeddings"]["embedding"]
     combined = vocabulary.VARIANTS["combined"]
@@ -89,10 +89,10 @@ def test_the_loops_init_moves_rows_by_token(tmp_path):
 
 def test_the_loops_init_names_sizes_that_differ():
     base, base_config = tiny_params("base")
-    setup = loop.build(_run_config("emma-tiny", decoder_layers=1))  # d_model 8, not 16
+    setup = components.build(_run_config("emma-tiny", decoder_layers=1))  # d_model 8, not 16
     with pytest.raises(ValueError, match=r"init checkpoint here is another architecture: d_model 16 \(init\) vs 8 \(this run\); "
                        r"decoder_layers 3 \(init\) vs 1 \(this run\); encoder_ffn_dim 32 \(init\) vs 8 \(this run\)$"):
-        loop.with_init_params(setup, loop.initial_state(setup, 0), loop.InitParams(base, base_config, "here"), seed=0)
+        components.with_init_params(setup, components.initial_state(setup, 0), components.InitParams(base, base_config, "here"), seed=0)
 
 
 def test_same_vocabulary_is_only_padded():

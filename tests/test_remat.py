@@ -8,7 +8,7 @@ import pytest
 
 from emma_jax.data.batch import BatchShape, synthetic_batch
 from emma_jax.model import Emma
-from emma_jax.training import loop
+from emma_jax.training import components
 from emma_jax.training.run_config import default_config
 from emma_jax.training.state import init_params
 from emma_jax.training.step import microbatch_grads
@@ -39,8 +39,8 @@ def loss_and_grads_fn(model: Emma, batch):
 @pytest.mark.parametrize("attention_impl", ["dense", "banded"])
 @pytest.mark.parametrize("scan_layers", [False, True], ids=["unscanned", "scanned"])
 def test_remat_gives_the_same_loss_and_gradients(scan_layers, attention_impl):
-    plain, _ = loop.build_model(small_config(scan_layers, remat=False, attention_impl=attention_impl))
-    rematted, _ = loop.build_model(small_config(scan_layers, remat=True, attention_impl=attention_impl))
+    plain, _ = components.build_model(small_config(scan_layers, remat=False, attention_impl=attention_impl))
+    rematted, _ = components.build_model(small_config(scan_layers, remat=True, attention_impl=attention_impl))
     assert rematted.remat and not plain.remat
     batch = synthetic_batch(SHAPE, vocab_size=plain.config.vocab_size, seed=1)
     params = init_params(plain, batch, jax.random.PRNGKey(0))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from tiny_runs import tiny_run_config
 
-from emma_jax.training import checkpoints, loop
+from emma_jax.training import checkpoints, run_config
 
 REPO = Path(__file__).resolve().parents[1]
 N, EVERY = 12, 3
@@ -214,19 +214,18 @@ def test_a_bad_file_is_named_in_one_line_and_a_failed_start_leaves_nothing(case,
 
 
 def test_the_resume_config_check_names_only_unsafe_keys():
-    from emma_jax.training.run_config import default_config
-
-    saved = json.loads(default_config().to_json())
-    config = default_config()
+    saved = json.loads(run_config.default_config().to_json())
+    config = run_config.default_config()
     config.parallel.data, config.train.num_steps, config.data.num_workers = 4, 500, 2
-    loop.check_resumed_config(config, "W", (), 10, {"run": saved})  # all safe
+    run_config.check_resumed_config(config, "W", (), 10, {"run": saved})  # all safe
     config.optimizer.peak_learning_rate, config.model.overrides = 3e-4, {"dropout": 0.0}
-    with pytest.raises(loop.ConfigMismatchError, match=r"model.overrides.dropout None -> 0.0, optimizer.peak_learning_rate 0.0001 -> 0.0003\. "):
-        loop.check_resumed_config(config, "W", (), 10, {"run": saved})
-    loop.check_resumed_config(config, "W", ("optimizer", "model.overrides"), 10, {"run": saved})
+    expected = r"model.overrides.dropout None -> 0.0, optimizer.peak_learning_rate 0.0001 -> 0.0003\. "
+    with pytest.raises(run_config.ConfigMismatchError, match=expected):
+        run_config.check_resumed_config(config, "W", (), 10, {"run": saved})
+    run_config.check_resumed_config(config, "W", ("optimizer", "model.overrides"), 10, {"run": saved})
     del saved["train"]["keep_checkpoints"]  # a key an older version did not save counts as its default
-    loop.check_resumed_config(config, "W", ("optimizer", "model"), 10, {"run": saved})
+    run_config.check_resumed_config(config, "W", ("optimizer", "model"), 10, {"run": saved})
     config.model.overrides = {}  # an override taken away is a change too
     saved["model"]["overrides"] = {"dropout": 0.0}
-    with pytest.raises(loop.ConfigMismatchError, match=r"model.overrides.dropout 0.0 -> None"):
-        loop.check_resumed_config(config, "W", ("optimizer",), 10, {"run": saved})
+    with pytest.raises(run_config.ConfigMismatchError, match=r"model.overrides.dropout 0.0 -> None"):
+        run_config.check_resumed_config(config, "W", ("optimizer",), 10, {"run": saved})

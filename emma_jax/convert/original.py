@@ -24,7 +24,7 @@ from emma_jax.convert.torch_names import WORD_EMBEDDING_KEY, from_torch_state_di
 from emma_jax.convert.vocabulary_resize import resize_state_dict
 from emma_jax.model.params import strip_vocabulary_padding, unstack_layers
 from emma_jax.training.checkpoints import load_params
-from emma_jax.training.loop import InitParams
+from emma_jax.training.components import InitParams
 
 Progress = Callable[[str], None]
 FORMATS = ("hf", "lightning")

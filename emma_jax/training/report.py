@@ -1,4 +1,5 @@
-"""What a run tells the person who started it: a progress line, a closing summary, a loss plot.
+"""What a run tells the person who started it: a progress line (its rate and ETA from
+`StepClock`), a closing summary, a loss plot.
 
 All three read the same facts: the scalars the loop writes to metrics.jsonl (`train/loss`,
 `train/loss/<task>`, `val/loss/<task>`, `eval/<split>/<task>/<metric>`), so a summary printed
@@ -7,10 +8,12 @@ after a resume, or for a run that was already complete, shows what the file hold
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import math
-from typing import Any, Sequence
+import time
+from typing import Any, Iterator, Sequence
 
 from emma_jax import files
 
@@ -188,3 +191,35 @@ def headline(*, step: int, num_steps: int, start_step: int, wall_s: float, compi
     resumed = f", resumed from step {start_step}" if start_step else ""
     return (f"run complete: {num_steps} steps{resumed} in {duration(wall_s)} "
             f"({duration(compile_s)} of it compiling the first step)")
+
+
+class StepClock:
+    """Wall time of one start, and the training rate measured after its first (compiling) step
+    with evaluation time left out: what the progress line's steps/s and ETA use."""
+
+    def __init__(self):
+        self.started = time.perf_counter()
+        self.compile_s = 0.0
+        self._first: tuple[float, int] | None = None  # (time, step) when the first step finished
+        self._paused_s = 0.0
+
+    def elapsed_s(self) -> float:
+        return time.perf_counter() - self.started
+
+    def first_step_done(self, step: int) -> None:
+        now = time.perf_counter()
+        self.compile_s, self._first = now - self.started, (now, step)
+
+    @contextlib.contextmanager
+    def paused(self) -> Iterator[None]:
+        begin = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused_s += time.perf_counter() - begin
+
+    def steps_per_s(self, step: int) -> float | None:
+        if self._first is None or step <= self._first[1]:
+            return None
+        return (step - self._first[1]) / max(time.perf_counter() - self._first[0] - self._paused_s, 1e-9)
+

@@ -2,12 +2,14 @@
 
 `default_config()` lists every key a run accepts, so a config file or a `--config.a.b=x` override
 naming an unknown key fails at once; `validate` checks a finished config (unknown keys in any
-sub-tree, values that cannot work together) before anything is built.
+sub-tree, values that cannot work together) before anything is built; `check_resumed_config`
+refuses to resume a workdir's checkpoints with changes outside `SAFE_TO_CHANGE`.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from typing import Any, Iterable, Mapping
 
 import ml_collections
@@ -15,11 +17,14 @@ import ml_collections
 from emma_jax.configs import EmmaConfig, get_preset
 from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
+from emma_jax.errors import RunError
 from emma_jax.model.attention import ATTENTION_CHOICES
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
 from emma_jax.training.nlvr2_data import NLVR2_SOURCES, nlvr2_settings
 from emma_jax.training.optimizer import DECAY_MASKS, SCHEDULES, OptimizerConfig
 from emma_jax.training.parallel import RULE_PRESETS
+
+logger = logging.getLogger(__name__)
 
 PARALLEL_MODES = ("jit", "pmap")
 DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES + NLVR2_SOURCES
@@ -277,3 +282,25 @@ def validate(config: ml_collections.ConfigDict) -> None:
         problems += _length_problems(config, model)
     if problems:
         raise ValueError("invalid run config: " + "; ".join(problems))
+
+
+class ConfigMismatchError(RunError):
+    """A workdir's checkpoints were saved with another config than the one requested."""
+
+
+def check_resumed_config(
+    config: ml_collections.ConfigDict, directory: Any, allowed: tuple[str, ...], step: int, saved: dict
+) -> None:
+    """Refuse to resume `step` when `config` changes keys outside SAFE_TO_CHANGE and `allowed`."""
+    changes = config_changes(saved.get("run", {}), config)
+    refused = unsafe_changes(changes, allowed)
+    if refused:
+        listed = ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in refused.items())
+        raise ConfigMismatchError(
+            f"{directory} holds checkpoints (latest step {step}) of a run with another config: {listed}. "
+            f"Nothing was changed. Use another --workdir, or resume with the new values: "
+            f"--allow_config_change={','.join(refused)}"
+        )
+    for key, (old, new) in changes.items():
+        logger.info("resuming with %s %r (was %r)", key, new, old)
+
