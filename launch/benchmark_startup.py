@@ -50,7 +50,7 @@ def one_start(preset: str, cache_dir: str | None) -> dict[str, float]:
     policy = agent.Policy.prepared(model, random_params(model), "combined")
     jax.block_until_ready(policy.params)
     tokenizer = load_tokenizer(_TOKENIZER.value, "combined")
-    frames = [ds.synthetic_frame([0, 1, 2], np.random.default_rng(0))]
+    frames = [ds.synthetic_simbot_frame([0, 1, 2], np.random.default_rng(0))]
     loaded = time.perf_counter()
     agent.act(policy, frames, "pick up the red bowl", ds.EMPTY_INVENTORY, None, (), tokenizer, agent.AgentConfig())
     acted = time.perf_counter()

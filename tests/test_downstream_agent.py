@@ -11,7 +11,7 @@ from flax.linen import meta
 from test_convert_names import random_state_dict
 from test_decoding import CR_PHRASES, full_logits_fn, reference_beam, reference_constrained_beam, start_prefix
 
-from emma_jax import agent
+from emma_jax import agent, vocabulary
 from emma_jax.configs import EMMA_TINY, get_preset
 from emma_jax.convert import from_torch_state_dict
 from emma_jax.data.tasks import downstream as ds
@@ -36,7 +36,7 @@ def policy():
 
 def frames(n, seed=0):
     rng = np.random.default_rng(seed)
-    return [ds.synthetic_frame([0, 1, 2], rng) for _ in range(n)]
+    return [ds.synthetic_simbot_frame([0, 1, 2], rng) for _ in range(n)]
 
 
 def test_defaults_are_the_original_api_paths():
@@ -67,7 +67,7 @@ def test_cr_policy_routes_with_its_constraint_as_hf_does(cr_policy, fixtures_dir
         expected = reference_constrained_beam(full_logits_fn(model, params, batch, 8), start_prefix(1), 8, 2, CR_PHRASES,
                                               min_length=1)  # fmt: skip
         assert output == clean(tokenizer.decode(expected[0].tolist()))
-        pairs = [f"{kind}{cls}" for kind in ("<act>", "<search>") for cls in ds.vocabulary.CR_TOKENS[2:]]
+        pairs = [f"{kind}{cls}" for kind in ("<act>", "<search>") for cls in vocabulary.CR_TOKENS[2:]]
         assert any(pair in output.replace(" ", "") for pair in pairs), output  # where it is, is the model's choice
         assert (route, match) == (agent.route_of(output), routing_decision(output)[1])
 
