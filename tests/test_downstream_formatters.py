@@ -360,6 +360,51 @@ def test_routing_example_strings_and_frame(tokenizer):
     np.testing.assert_array_equal(neg.encoded.object_features, pool[1].region_features)  # the frame without a hammer
 
 
+def place_row(*, action_type="Place", inventory="Apple", synthetic=True) -> dict:
+    """A synthetic one-action instruction: put the held apple on the round table."""
+    row = hammer_row()
+    row["synthetic"] = synthetic
+    row["instruction"].update(instruction="place the apple on the round table", actions=[3], question_answers=None)
+    action = {"id": 3, "type": action_type, "colorImages": ["p0.png"], "inventory_object_id": inventory,
+              action_type.lower(): {"object": {"id": "TableRound_02_10000", "colorImageIndex": 0, "mask": [30, 150, 120, 174]}}}
+    row["actions"] = [action]
+    return row
+
+
+def routing(row, tokenizer, rng, **kwargs) -> ds.DownstreamExample:
+    frames = [pixel_frame([30, 150, 120, 174], 0, 3, 0, seed=4)]
+    pool = [frame_with([[0, 0, 1, 1]], [1], 5)]  # no table
+    return ds.format_contextual_routing(simbot.parse_instance(row, "p"), frames, tokenizer, NAMES, rng=rng, negative_pool=pool, **kwargs)
+
+
+def test_missing_inventory_follows_the_original_rules(tokenizer):
+    """SimBotCRDataset._augment_synthetic_inventory: a synthetic instruction whose action needs a held
+    object reads `Inventory: empty.` and routes to `<act><missing_inventory> {held}`, with p 0.35 after
+    a positive and 0.2 after a negative (0.6 / 0.4 in the original: 0.29 in all)."""
+    rng = np.random.default_rng(0)
+    missing = routing(place_row(), tokenizer, rng, negative_proba=0.0, missing_inventory_proba=(1.0, 0.0))
+    assert missing.source_text == "Predict the system act: inventory: empty. place the apple on the round table."
+    assert missing.target_text == "<act><missing_inventory> apple" and missing.group == "<act><missing_inventory>"
+    kept = routing(place_row(), tokenizer, rng, negative_proba=0.0, missing_inventory_proba=(0.0, 1.0))
+    assert kept.source_text == "Predict the system act: inventory: apple. place the apple on the round table."
+    assert kept.target_text == "<act><one_match> table"
+    after_negative = routing(place_row(), tokenizer, rng, negative_proba=1.0, missing_inventory_proba=(0.0, 1.0))
+    assert after_negative.target_text == "<act><missing_inventory> apple"
+    negative = routing(place_row(), tokenizer, rng, negative_proba=1.0, missing_inventory_proba=(1.0, 0.0))
+    assert negative.target_text == "<act><no_match> table"
+    # A human instruction, an action that needs no held object, nothing held; validation (no rng).
+    for row in (place_row(synthetic=False), place_row(action_type="Open"), place_row(inventory=None)):
+        assert "missing" not in routing(row, tokenizer, rng, negative_proba=0.5, missing_inventory_proba=(1.0, 1.0)).target_text
+    assert "missing" not in routing(place_row(), tokenizer, None, missing_inventory_proba=(1.0, 1.0)).target_text
+    probas = ds.downstream_settings()["missing_inventory_proba"]
+    assert probas == (0.35, 0.2)
+    drawn = collections.Counter(
+        routing(place_row(), tokenizer, rng, negative_proba=0.4, missing_inventory_proba=probas).group for _ in range(600)
+    )
+    assert abs(drawn["<act><missing_inventory>"] / 600 - (0.6 * 0.35 + 0.4 * 0.2)) < 0.05, drawn
+    assert abs(drawn["<act><no_match>"] / 600 - 0.4 * 0.8) < 0.05, drawn
+
+
 # --- bad input ---------------------------------------------------------------------------
 
 def test_frame_index_beyond_the_action_frames_names_the_instance(tokenizer):

@@ -55,6 +55,7 @@ class FormatSettings:
     max_target_tokens: int = ds.MAX_TEXT_TOKENS
     shuffle_objects: bool = False
     negative_proba: float = 0.5
+    missing_inventory_proba: tuple[float, float] = (0.0, 0.0)
     temporal_masks: bool = False
 
 
@@ -173,7 +174,8 @@ def format_item(
     negatives = dict(negative_pool=split.negative_pool, negative_proba=settings.negative_proba if rng is not None else 0.0,
                      max_target_tokens=settings.max_target_tokens)  # fmt: skip
     if item.task == ds.ROUTING_TASK:
-        return ds.format_contextual_routing(instance, frames[0], tokenizer, split.names, **negatives, **common)
+        return ds.format_contextual_routing(instance, frames[0], tokenizer, split.names,
+                                            missing_inventory_proba=settings.missing_inventory_proba, **negatives, **common)
     return ds.format_visual_grounding(instance, frames[-1], tokenizer, split.names, **negatives, **common)
 
 

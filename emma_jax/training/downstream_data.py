@@ -108,6 +108,7 @@ def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
         max_target_tokens=s.max_target_tokens,
         shuffle_objects=s.shuffle_objects,
         negative_proba=s.negative_proba,
+        missing_inventory_proba=tuple(s.missing_inventory_proba),
         temporal_masks=s.temporal_masks,
     )
 

@@ -28,7 +28,7 @@ GROUNDING_PROMPTS = ("Find the object: {caption}", "Locate the object: {caption}
 ACTION_PROMPT, GROUNDING_PROMPT = ACTION_PROMPTS[0], GROUNDING_PROMPTS[0]
 ROUTING_PROMPT = "Predict the system act: {instruction}"
 ACT, SEARCH = "<act>", "<search>"
-ONE_MATCH, NO_MATCH, TOO_MANY_MATCHES = vocabulary.CR_TOKENS[2:5]
+ONE_MATCH, NO_MATCH, TOO_MANY_MATCHES, MISSING_INVENTORY = vocabulary.CR_TOKENS[2:6]
 
 
 def format_instruction(text: str) -> str:

@@ -27,7 +27,9 @@ from emma_jax.data.tasks.downstream.common import (
 from emma_jax.data.tasks.downstream.grounding import grounding_object
 from emma_jax.data.tasks.downstream.prompts import (
     ACT,
+    EMPTY_INVENTORY,
     MAX_TEXT_TOKENS,
+    MISSING_INVENTORY,
     NO_MATCH,
     ONE_MATCH,
     SEARCH,
@@ -38,7 +40,18 @@ from emma_jax.data.tasks.downstream.prompts import (
 
 # Question targets the original never turns into a clarification label.
 UNROUTED_QUESTION_TARGETS = frozenset({"water", "door", "office", "room"})
+# The actions the original's paraphraser always gives a held object (`requires_inventory`): the
+# ones its CR data turns into `<missing_inventory>` examples.
+INVENTORY_ACTIONS = frozenset({"Break", "Clean", "Fill", "Place", "Pour"})
 QUESTION_ROUTES = {QUESTION_LOCATION: ACT + NO_MATCH, QUESTION_DISAMBIGUATION: ACT + TOO_MANY_MATCHES}
+
+
+def holds_for_inventory_action(instance: SimBotInstance) -> bool:
+    """A synthetic, unambiguous one-action instruction (the original's `paraphrasable` ones) whose
+    action needs the object the agent holds."""
+    (first, *rest) = instance.actions
+    return (instance.synthetic and not instance.ambiguous and not rest and first.type in INVENTORY_ACTIONS
+            and first.inventory_object_id is not None)
 
 
 def routing_target(instance: SimBotInstance, names: ObjectNames) -> str:
@@ -77,6 +90,7 @@ def format_contextual_routing(
     shuffle_objects: bool = False,
     negative_pool: Sequence[Frame] = (),
     negative_proba: float = 0.5,
+    missing_inventory_proba: tuple[float, float] = (0.0, 0.0),
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
     max_target_tokens: int | None = None,
@@ -86,8 +100,11 @@ def format_contextual_routing(
     `frames` are the first action's colour images; the example sees its target frame, or frame 0
     for a `<no_match>` label. With probability `negative_proba` (needs `rng`) an
     `<act><one_match> X` object interaction becomes `<act><no_match> X` on a frame of
-    `negative_pool` with no region of X's class. The target is cut at `max_target_tokens`
-    (default `max_text_tokens`, the original's one tokenizer limit).
+    `negative_pool` with no region of X's class. A synthetic instance whose first action needs
+    a held object (`INVENTORY_ACTIONS`) and holds one then becomes, with probability
+    `missing_inventory_proba[0]` after a positive and `[1]` after a negative,
+    `<act><missing_inventory> {held object}` with `Inventory: empty.` in the source. The target
+    is cut at `max_target_tokens` (default `max_text_tokens`, the original's one tokenizer limit).
     """
     iid = instance.instance_id
     first = instance.actions[0]
@@ -98,9 +115,13 @@ def format_contextual_routing(
         negative = negative_for(first.object_id, names, negative_pool, rng)
         if negative is not None:
             frame, target = negative, _with_object(ACT + NO_MATCH, names.readable(first.object_id))
+    inventory = inventory_name(first, names)
+    if target.startswith((ACT + ONE_MATCH, ACT + NO_MATCH)) and holds_for_inventory_action(instance):
+        if draw(rng, missing_inventory_proba[NO_MATCH in target]):
+            target, inventory = f"{ACT}{MISSING_INVENTORY} {inventory}", EMPTY_INVENTORY
     (frame,) = shuffled_frames([frame], rng, shuffle_objects)
     target = target.lower()
-    source = routing_source_text(instance.instruction, inventory_name(first, names))
+    source = routing_source_text(instance.instruction, inventory)
     encoded = encoded_example(
         visual_arrays([frame], instance_id=iid),
         tokenizer.encode(source, max_length=max_text_tokens),

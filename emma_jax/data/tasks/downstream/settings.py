@@ -46,6 +46,7 @@ def downstream_settings(**overrides) -> dict:
         max_target_tokens=MAX_TEXT_TOKENS,
         shuffle_objects=False,
         negative_proba=0.5,
+        missing_inventory_proba=(0.35, 0.2),  # after a positive / a negative CR example (the original's)
         temporal_masks=False,
         weighted_sampling=True,
         weight_temperature=1.3,
