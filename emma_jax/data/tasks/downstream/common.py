@@ -11,7 +11,7 @@ import numpy as np
 from emma_jax import vocabulary
 from emma_jax.data.batch import EncodedExample
 from emma_jax.data.instances import Frame
-from emma_jax.data.sources.simbot import InvalidSimBotInstanceError, ObjectNames, SimBotAction
+from emma_jax.data.sources.simbot import InvalidSimBotInstanceError, ObjectNames, SimBotAction, SimBotInstance
 from emma_jax.data.tasks.regions import match_boxes, visual_inputs
 
 IOU_THRESHOLD = 0.5  # a region matches an object box when IoU > 0.5 (strictly)
@@ -159,3 +159,38 @@ def object_mask(action: SimBotAction, *, instance_id: str):
             f"instance {instance_id}: action {action.id} ({action.type}) on {action.object_id} has no mask"
         )
     return obj["mask"]
+
+
+def one_frame_example(
+    instance: SimBotInstance,
+    frame: Frame,
+    source: str,
+    target: str,
+    task: str,
+    tokenizer: Tokenizer,
+    *,
+    group: str,
+    object_name: str | None,
+    temporal: bool,
+    max_text_tokens: int,
+    max_target_tokens: int | None,
+) -> DownstreamExample:
+    """CR's and VG's tail: one frame, both texts tokenized (the target capped at
+    `max_target_tokens`, default `max_text_tokens`), the example with its sampler group."""
+    encoded = encoded_example(
+        visual_arrays([frame], instance_id=instance.instance_id),
+        tokenizer.encode(source, max_length=max_text_tokens),
+        tokenizer.encode(target, max_length=max_target_tokens or max_text_tokens),
+        task,
+        temporal=temporal,
+        separator_id=tokenizer.token_to_id("."),
+    )
+    return DownstreamExample(
+        encoded=encoded,
+        source_text=source,
+        target_text=target,
+        instance_id=instance.instance_id,
+        group=group,
+        mission_type=instance.mission_type,
+        object_name=object_name,
+    )

@@ -20,13 +20,12 @@ from emma_jax.data.tasks.downstream.common import (
     DownstreamExample,
     Tokenizer,
     draw,
-    encoded_example,
     match_region,
     negative_for,
     object_mask,
+    one_frame_example,
     select_frame,
     shuffled_frames,
-    visual_arrays,
 )
 from emma_jax.data.tasks.downstream.prompts import GROUNDING_PROMPTS, MAX_TEXT_TOKENS, draw_prompt, grounding_source_text, inventory_name
 
@@ -100,21 +99,7 @@ def format_visual_grounding(
         target = f"{vocabulary.frame_token(1)} {vocabulary.vis_token(region + 1)} {vocabulary.STOP_TOKEN}."
     target = target.lower()
     source = grounding_source_text(instance.instruction, inventory_name(action, names), draw_prompt(GROUNDING_PROMPTS, rng))
-    encoded = encoded_example(
-        visual_arrays([frame], instance_id=iid),
-        tokenizer.encode(source, max_length=max_text_tokens),
-        tokenizer.encode(target, max_length=max_target_tokens or max_text_tokens),
-        GROUNDING_TASK,
-        temporal=temporal,
-        separator_id=tokenizer.token_to_id("."),
-    )
-    return DownstreamExample(
-        encoded=encoded,
-        source_text=source,
-        target_text=target,
-        instance_id=iid,
-        group="search_negative" if region is None else "search_positive",
-        mission_type=instance.mission_type,
-        object_name=name.lower(),
-    )
+    group = "search_negative" if region is None else "search_positive"
+    return one_frame_example(instance, frame, source, target, GROUNDING_TASK, tokenizer, group=group, object_name=name.lower(),
+                             temporal=temporal, max_text_tokens=max_text_tokens, max_target_tokens=max_target_tokens)
 

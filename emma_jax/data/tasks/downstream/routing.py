@@ -18,11 +18,10 @@ from emma_jax.data.tasks.downstream.common import (
     DownstreamExample,
     Tokenizer,
     draw,
-    encoded_example,
     negative_for,
+    one_frame_example,
     select_frame,
     shuffled_frames,
-    visual_arrays,
 )
 from emma_jax.data.tasks.downstream.grounding import grounding_object
 from emma_jax.data.tasks.downstream.prompts import (
@@ -122,21 +121,8 @@ def format_contextual_routing(
     (frame,) = shuffled_frames([frame], rng, shuffle_objects)
     target = target.lower()
     source = routing_source_text(instance.instruction, inventory)
-    encoded = encoded_example(
-        visual_arrays([frame], instance_id=iid),
-        tokenizer.encode(source, max_length=max_text_tokens),
-        tokenizer.encode(target, max_length=max_target_tokens or max_text_tokens),
-        ROUTING_TASK,
-        temporal=temporal,
-        separator_id=tokenizer.token_to_id("."),
-    )
-    return DownstreamExample(
-        encoded=encoded,
-        source_text=source,
-        target_text=target,
-        instance_id=iid,
-        group=routing_intent(target),
-        mission_type=instance.mission_type,
-        object_name=target.split(" ", 1)[1] if " " in target else None,
-    )
+    object_name = target.split(" ", 1)[1] if " " in target else None
+    return one_frame_example(instance, frame, source, target, ROUTING_TASK, tokenizer, group=routing_intent(target),
+                             object_name=object_name, temporal=temporal, max_text_tokens=max_text_tokens,
+                             max_target_tokens=max_target_tokens)
 
