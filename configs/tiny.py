@@ -14,7 +14,7 @@ scored at steps 500 and 1000; docs/training.md ("The quick run") has the figures
 settings were chosen.
 """
 
-from emma_jax.training.run_config import default_config
+from emma_jax.training.run_config import default_config, evaluator
 
 
 def get_config():
@@ -31,7 +31,7 @@ def get_config():
     config.train.log_every = 100
     config.train.eval_every = 500
     config.train.checkpoint_every = 500
-    config.eval.generation = True
+    config.evals.generation = evaluator("generation")
     config.optimizer.peak_learning_rate = 1e-3
     config.optimizer.warmup_steps = 0.1
     return config

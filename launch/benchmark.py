@@ -120,11 +120,10 @@ def _peak_memory_bytes() -> int:
 def run_one(setting: Setting, *, steps: int, warmup: int) -> dict:
     """Time the train step, the eval forward and the encoder forward of one setting."""
     import jax
-    import jax.numpy as jnp
 
     from emma_jax.configs import get_preset
     from emma_jax.data.batch import BatchShape, synthetic_batch
-    from emma_jax.model import Emma
+    from emma_jax.model import Emma, Runtime
     from emma_jax.model.attention import resolve_impl
     from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
     from emma_jax.training.optimizer import OptimizerConfig, make_optimizer
@@ -134,13 +133,8 @@ def run_one(setting: Setting, *, steps: int, warmup: int) -> dict:
     config = get_preset(setting.preset)
     shape = BatchShape(setting.batch_size, setting.frames, setting.frames * OBJECTS_PER_FRAME, TEXT, TARGET)
     batch = synthetic_batch(shape, objects_per_frame=OBJECTS_PER_FRAME, vocab_size=config.vocab_size)
-    model = Emma(
-        config,
-        dtype=jnp.dtype(setting.dtype),
-        scan_layers=setting.scan_layers,
-        remat=setting.remat,
-        attention_impl=setting.attention_impl,
-    )
+    runtime = Runtime(setting.dtype, scan_layers=setting.scan_layers, remat=setting.remat, attention_impl=setting.attention_impl)
+    model = Emma(config, runtime)
     optimizer = make_optimizer(OptimizerConfig(total_steps=1000, warmup_steps=10, vocab_size=config.vocab_size))
     state = create_train_state(init_params(model, batch, jax.random.PRNGKey(0)), optimizer.tx, jax.random.PRNGKey(1))
     batch = jax.device_put(batch)

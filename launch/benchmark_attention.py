@@ -16,7 +16,7 @@ from flax import linen as nn
 
 from emma_jax.configs import get_preset
 from emma_jax.data.batch import BatchShape, synthetic_batch
-from emma_jax.model import Emma
+from emma_jax.model import Emma, Runtime
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _CONFIG = flags.DEFINE_string("config", "emma-small", "preset name")
@@ -50,7 +50,7 @@ def main(argv):
             variables = nn.meta.unbox(Emma(config).init(jax.random.PRNGKey(0), **inputs, decoder_input_ids=batch["decoder_input_ids"]))
         outputs, seconds = {}, {}
         for impl in ("dense", "banded"):
-            model = Emma(config, attention_impl=impl)
+            model = Emma(config, Runtime(attention_impl=impl))
             encode = jax.jit(lambda v, x, model=model: model.apply(v, **x, method=Emma.encode)[0])
             outputs[impl] = np.asarray(encode(variables, inputs))
             seconds[impl] = median_seconds(lambda: encode(variables, inputs), _REPEATS.value)

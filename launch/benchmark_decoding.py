@@ -33,7 +33,6 @@ import statistics
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 from flax.linen import meta
@@ -41,7 +40,7 @@ from flax.linen import meta
 from emma_jax import host_memory, vocabulary
 from emma_jax.configs import get_preset
 from emma_jax.evaluation import decoding
-from emma_jax.model import Emma
+from emma_jax.model import Emma, Runtime
 from emma_jax.model.emma import dummy_inputs, init_variables
 
 FLAGS = flags.FLAGS
@@ -154,7 +153,7 @@ def main(argv):
         print(json.dumps(roofline), flush=True)
         results.append(roofline)
         for dtype in FLAGS.dtypes:
-            model = Emma(get_preset(name), dtype=jnp.dtype(dtype))
+            model = Emma(get_preset(name), Runtime(dtype))
             model, dtype_params = (model, params) if FLAGS.plain else decoding.prepare(model, params)
             for case in FLAGS.cases:
                 batch_size, beams = (int(v) for v in case.split("x"))

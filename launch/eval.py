@@ -1,23 +1,23 @@
-"""Evaluate a checkpoint by generation: `python launch/eval.py --config=configs/tiny.py --checkpoint=DIR`.
+"""Evaluate a checkpoint: `python launch/eval.py --config=configs/tiny.py --checkpoint=DIR`.
 
-DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step unless
---step. Prints the per-task metrics as a table and writes `eval/<split>_step<N>.json` (the
-metrics), `eval/<split>_step<N>_samples.txt` and `.html` (predictions beside their inputs; the
-HTML draws grounding boxes) and TensorBoard scalars under --workdir (default: the run's
-workdir). Decoding: --num_beams, --max_length (decoder length, start token included; default
-the config's target length + 1), --min_length, --length_penalty. --tokenizer turns ids into text
-(a tokenizer path for `load_tokenizer`; default: the run's); without one, ids are shown as `#id`.
+DIR is a run's workdir (or its `checkpoints/` folder); its latest complete step unless --step.
+It runs the config's evaluators (`config.evals`, the objects the training loop runs; see
+emma_jax.training.evaluators), with the data source's decoding evaluator added when the config
+lists none: "generation" for the pretraining and NLVR2 sources, "dtc" for a DTC run (CR accuracy
+and macro F1 with the first tokens forced, AE exact match per action and per instruction prompted
+with the gold past actions, VG accuracy, each also per mission type).
 
-A DTC run (`data.source` simbot or generated_simbot) is scored on its validation instructions
-with emma_jax.evaluation.downstream: CR accuracy and macro F1 (first tokens forced), AE exact
-match per action and per instruction (prompted with the gold past actions), VG accuracy, and
-each per mission type; beams default to `downstream.num_beams`, the decoder length to
-`downstream.max_target_tokens` + 1, the tokenizer to the run's.
+Prints the validation loss and each decoding evaluator's metrics as tables, and writes
+`eval/<split>_step<N>_loss.json` (the loss per task), `eval/<split>_step<N>.json` (the metrics),
+`..._samples.txt` and `.html` (predictions beside their inputs; the HTML draws grounding boxes)
+and TensorBoard scalars under --workdir (default: the run's workdir). --num_beams, --max_length (decoder length, start token included), --min_length,
+--length_penalty and --samples_per_task, when given, replace every decoding evaluator's setting.
+--tokenizer shows generation's ids as text (default: the run's; without one, ids are `#id`).
 """
 
 from __future__ import annotations
 
-import logging
+import dataclasses
 
 from absl import flags
 from ml_collections import config_flags
@@ -29,12 +29,14 @@ _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "A run's workdir or its ch
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest complete one).")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where results go (default: the run's workdir).")
 _SPLIT = flags.DEFINE_string("split", "validation", "Name of the evaluated split, used in file and metric names.")
-_NUM_BEAMS = flags.DEFINE_integer("num_beams", 1, "Beam size (1: greedy).")
+_NUM_BEAMS = flags.DEFINE_integer("num_beams", None, "Beam size (1: greedy).")
 _MAX_LENGTH = flags.DEFINE_integer("max_length", None, "Decoder length including the start token.")
-_MIN_LENGTH = flags.DEFINE_integer("min_length", 0, "Minimum decoder length (HF semantics).")
-_LENGTH_PENALTY = flags.DEFINE_float("length_penalty", 1.0, "Beam score = sum log-prob / length ** penalty.")
+_MIN_LENGTH = flags.DEFINE_integer("min_length", None, "Minimum decoder length (HF semantics).")
+_LENGTH_PENALTY = flags.DEFINE_float("length_penalty", None, "Beam score = sum log-prob / length ** penalty.")
+_SAMPLES = flags.DEFINE_integer("samples_per_task", None, "Predictions per task written to the samples file.")
 _TOKENIZER = flags.DEFINE_string("tokenizer", None, "Tokenizer path, to show text instead of ids.")
-_SAMPLES = flags.DEFINE_integer("samples_per_task", 5, "Predictions per task written to the samples file.")
+_DECODING_FLAGS = {"num_beams": _NUM_BEAMS, "max_length": _MAX_LENGTH, "min_length": _MIN_LENGTH,
+                   "length_penalty": _LENGTH_PENALTY, "samples_per_task": _SAMPLES}  # fmt: skip
 flags.mark_flags_as_required(["config", "checkpoint"])
 
 
@@ -49,17 +51,12 @@ def checkpoint_paths(path: str):
 def main(argv) -> None:
     del argv
     cli.quiet_libraries()
-    import dataclasses
-
-    import jax.numpy as jnp
-
     from emma_jax import vocabulary
     from emma_jax.compilation_cache import use_compilation_cache
     from emma_jax.data.tokenizer import load_tokenizer
     from emma_jax.evaluation import evaluate
-    from emma_jax.model import Emma, check_params
-    from emma_jax.training import checkpoints, inputs
-    from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
+    from emma_jax.model import Emma, Runtime, check_params
+    from emma_jax.training import checkpoints, evaluators, inputs
     from emma_jax.training.pretraining_data import run_tokenizer
     from emma_jax.training.run_config import model_config
 
@@ -69,62 +66,42 @@ def main(argv) -> None:
     params, _, step = checkpoints.load_checkpoint(checkpoint_dir, step=_STEP.value)
     model_cfg = model_config(config)
     # Evaluation parameters come back unscanned with exactly vocab_size rows (load_params).
-    model = Emma(model_cfg, dtype=jnp.dtype(config.model.dtype), attention_impl=config.model.attention_impl)
+    model = Emma(model_cfg, Runtime(config.model.dtype, attention_impl=config.model.attention_impl))
     check_params(params, model)
 
-    log = logging.getLogger("emma_jax.eval")
-    if config.data.source in DOWNSTREAM_SOURCES:
-        report, decoding_config = _downstream_report(config, model, params, run_dir, step)
-    else:
-        decoding_config = _decoding_config(config.data.target_length + 1, _NUM_BEAMS.value)
-        train, validation = inputs.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
-        train.close()
-        variant = vocabulary.variant_for_size(model_cfg.vocab_size)
-        tokenizer = load_tokenizer(_TOKENIZER.value, variant) if _TOKENIZER.value else run_tokenizer(config, run_dir, variant)
-        decode_text = evaluate.ids_to_text if tokenizer is None else evaluate.tokenizer_text_decoder(tokenizer)
-        log.info("decoding %d validation batches (the first compiles the decoder)", len(validation.batches))
-        report = evaluate.evaluate(model, params, validation.batches, decoding_config, split=_SPLIT.value, step=step,
-                                   decode_text=decode_text, references=validation.references, samples_per_task=_SAMPLES.value)
-    paths = evaluate.write_report(report, _WORKDIR.value or run_dir)
-    settings = {k: v for k, v in dataclasses.asdict(decoding_config).items() if k in ("max_length", "min_length", "num_beams")}
-    print(f"{_SPLIT.value} split of {checkpoint_dir / str(step)}: {report.num_examples} examples, decoding {settings}")
-    print(evaluate.metrics_table(report))
-    print("\n".join(f"{name}: {path}" for name, path in paths.items()))
+    train, validation = inputs.make_datasets(config, model_cfg, run_dir)  # a generated run's tokenizer is made here
+    train.close()
+    variant = vocabulary.variant_for_size(model_cfg.vocab_size)
+    tokenizer = load_tokenizer(_TOKENIZER.value, variant) if _TOKENIZER.value else run_tokenizer(config, run_dir, variant)
+    placement = evaluators.checkpoint_placement(model, config.train.label_smoothing)
+    run = evaluators.make_evaluators(config, _specs(config), model=model, placement=placement, validation=validation,
+                                     workdir=run_dir, split=_SPLIT.value, tokenizer=tokenizer)  # fmt: skip
+    out_dir = _WORKDIR.value or run_dir
+    print(f"{_SPLIT.value} split of {checkpoint_dir / str(step)}")
+    for evaluator in run:
+        outcome = evaluator(step, params)
+        if outcome.report is None:
+            path = evaluators.write_loss(outcome.scalars, out_dir, _SPLIT.value, step)
+            print(f"{evaluator.name}: {evaluators.loss_line(outcome.scalars)}\n{evaluator.name}: {path}")
+            continue
+        paths = evaluate.write_report(outcome.report, out_dir)
+        settings = {k: getattr(evaluator.decoding, k) for k in ("max_length", "min_length", "num_beams")}
+        print(f"\n{evaluator.name}: {outcome.report.num_examples} examples, decoding {settings}")
+        print(evaluate.metrics_table(outcome.report))
+        print("\n".join(f"{name}: {path}" for name, path in paths.items()))
 
 
-def _decoding_config(default_max_length: int, default_beams: int):
-    from emma_jax.evaluation import decoding
+def _specs(config):
+    """The config's evaluators, the source's decoding one added if none decodes, with the
+    decoding flags that were given applied to every decoding evaluator."""
+    from emma_jax.training import evaluators
+    from emma_jax.training.run_config import evaluator_specs
 
-    return decoding.DecodingConfig(
-        max_length=_MAX_LENGTH.value or default_max_length, min_length=_MIN_LENGTH.value,
-        num_beams=_NUM_BEAMS.value if flags.FLAGS["num_beams"].present else default_beams,
-        length_penalty=_LENGTH_PENALTY.value,
-    )  # fmt: skip
-
-
-def _downstream_report(config, model, params, run_dir, step: int):
-    """CR / AE / VG scores on the run's validation instructions: CR with its forced first tokens,
-    AE prompted with the gold past actions (emma_jax.evaluation.downstream)."""
-    from emma_jax.evaluation import decoding, evaluate
-    from emma_jax.evaluation import downstream as ev
-    from emma_jax.training.downstream_data import validation_examples
-
-    examples, tokenizer, collate_chunk = validation_examples(config, model.config, run_dir)
-    model, params = decoding.prepare(model, params)  # evaluate.decode_batches does this on the other path
-    decoding_config = _decoding_config(config.downstream.max_target_tokens + 1, config.downstream.num_beams)
-    first_tokens = decoding.contextual_routing_first_tokens(token_id=tokenizer.token_to_id)
-    predictions = ev.predict(
-        examples,
-        collate_chunk,
-        lambda batch, prefix, allowed: decoding.generate(
-            model, params, batch, decoding_config, decoder_prefix=prefix, allowed_tokens=allowed
-        ).tokens,
-        evaluate.tokenizer_text_decoder(tokenizer),
-        routing_allowed=decoding.allowed_token_mask(model.config.vocab_size, first_tokens),
-        batch_size=config.train.batch_size,
-    )
-    report = ev.eval_report(predictions, examples, split=_SPLIT.value, step=step, samples_per_task=_SAMPLES.value)
-    return report, decoding_config
+    specs = evaluator_specs(config)
+    if not any(s.kind in evaluators.DECODING_KINDS for s in specs):
+        specs.append(evaluators.source_decoding_spec(config))
+    given = {name: flag.value for name, flag in _DECODING_FLAGS.items() if flag.value is not None}
+    return [dataclasses.replace(s, **given) if s.kind in evaluators.DECODING_KINDS else s for s in specs]
 
 
 if __name__ == "__main__":

@@ -177,9 +177,9 @@ def test_table_gives_exactly_the_model_tree(scan_layers, multiple):
     import jax
     from flax.linen import meta
 
-    from emma_jax.model import Emma, init_variables
+    from emma_jax.model import Emma, Runtime, init_variables
 
-    model = Emma(EMMA_TINY, scan_layers=scan_layers, vocab_pad_multiple=multiple)
+    model = Emma(EMMA_TINY, Runtime(scan_layers=scan_layers), vocab_pad_multiple=multiple)
     abstract = jax.eval_shape(lambda: init_variables(model, jax.random.key(0)))
     assert set(abstract) == {"params"}
     model_shapes = {p: tuple(x.shape) for p, x in flatten(meta.unbox(abstract["params"])).items()}

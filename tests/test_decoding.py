@@ -19,7 +19,7 @@ from emma_jax.configs import EmmaConfig
 from emma_jax.convert import from_torch_state_dict
 from emma_jax.data.batch import BatchShape, EncodedExample, collate, synthetic_batch, synthetic_examples
 from emma_jax.evaluation import decoding
-from emma_jax.model import Emma, check_params
+from emma_jax.model import Emma, Runtime, check_params
 from emma_jax.model.emma import init_variables
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
@@ -432,7 +432,7 @@ def test_beam_length_penalty_min_length_forbidden_and_prefix(tiny, logits_fn):
 
 def test_beam_search_on_scanned_layers_equals_hf_reference(tiny):
     _, _, batch = tiny
-    model = Emma(CONFIG, scan_layers=True)  # caches stacked on a leading layer axis
+    model = Emma(CONFIG, Runtime(scan_layers=True))  # caches stacked on a leading layer axis
     params = random_params(model, seed=2)
     out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH, num_beams=3))
     expected, _ = reference_beam(full_logits_fn(model, params, batch, LENGTH), start_prefix(3), LENGTH, 3)
@@ -517,7 +517,7 @@ def test_golden_weights_cached_equals_uncached(golden_dir, case, num_beams):
 def test_bfloat16_greedy_equals_uncached_bfloat16(tiny):
     """bf16 compute: weights cast once per call give the tokens of the uncached bf16 model."""
     _, params, batch = tiny
-    model = Emma(CONFIG, dtype=jnp.bfloat16)
+    model = Emma(CONFIG, Runtime(jnp.bfloat16))
     out = decoding.generate(model, params, batch, decoding.DecodingConfig(max_length=LENGTH))
     reference = reference_greedy(full_logits_fn(model, params, batch, LENGTH), start_prefix(3), LENGTH)
     np.testing.assert_array_equal(np.asarray(out.tokens), reference)
@@ -527,8 +527,8 @@ def test_bfloat16_greedy_equals_uncached_bfloat16(tiny):
 def test_prepared_pair_decodes_as_the_uncached_model(tiny, dtype):
     """`prepare`: out_in kernels and matrices in the compute dtype; greedy equals the uncached model."""
     model, params, batch = tiny
-    prepared_model, prepared = decoding.prepare(Emma(CONFIG, dtype=dtype), params)
-    assert prepared_model.kernel_layout == "out_in"
+    prepared_model, prepared = decoding.prepare(Emma(CONFIG, Runtime(dtype)), params)
+    assert prepared_model.runtime.kernel_layout == "out_in"
     layer = prepared["decoder"]["layers_0"]
     assert layer["self_attn"]["q_proj"]["kernel"].dtype == jnp.dtype(dtype)
     assert layer["self_attn"]["q_proj"]["kernel"].shape == (2, 8, 16)  # (heads, head_dim, d_model)

@@ -30,7 +30,7 @@ def policy():
     model = Emma(get_preset("emma-tiny-combined"))
     params = meta.unbox(init_variables(model, jax.random.PRNGKey(0))["params"])
     policy = agent.Policy.prepared(model, params, "combined")
-    assert policy.model.kernel_layout == "out_in"
+    assert policy.model.runtime.kernel_layout == "out_in"
     return policy
 
 

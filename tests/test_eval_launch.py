@@ -101,6 +101,9 @@ def test_launch_eval_writes_metrics_samples_and_tensorboard(tmp_path):
     table = {line.split()[0]: line.split()[1] for line in result.stdout.splitlines()[2:] if line.split()[:1] in ([t] for t in written["counts"])}
     assert table == {task: str(count) for task, count in written["counts"].items()}  # the console table
     assert (tmp_path / "eval" / "validation_step3_samples.html").read_text().startswith("<!doctype html>")
+    loss = json.loads((tmp_path / "eval" / "validation_step3_loss.json").read_text())  # the config's loss evaluator
+    assert loss["step"] == 3 and loss["scalars"]["val/loss"] > 0
+    assert set(loss["scalars"]) - {"val/loss"} == {f"val/loss/{task}" for task in written["counts"]}
 
 
 def test_launch_eval_on_generated_instances_decodes_with_the_runs_tokenizer(tmp_path):

@@ -8,7 +8,7 @@ from flax import linen as nn
 
 from emma_jax import configs, vocabulary
 from emma_jax.data.batch import BatchShape, synthetic_batch
-from emma_jax.model import Emma
+from emma_jax.model import Emma, Runtime
 from emma_jax.model.summary import parameter_count
 from emma_jax.model.validation import validate_inputs
 from emma_jax.model_inputs import MODEL_INPUT_FIELDS
@@ -80,7 +80,7 @@ def test_dropout_of_an_example_does_not_depend_on_its_batch(batch, variables):
 
 
 def test_bfloat16_compute_keeps_float32_params_and_logits(batch, variables):
-    out = Emma(CONFIG, dtype=jnp.bfloat16).apply(variables, **batch)
+    out = Emma(CONFIG, Runtime(jnp.bfloat16)).apply(variables, **batch)
     ref = Emma(CONFIG).apply(variables, **batch)
     assert out.logits.dtype == jnp.float32
     assert out.encoder_last_hidden_state.dtype == jnp.bfloat16
@@ -210,7 +210,7 @@ def test_out_in_kernel_layout_computes_the_same_function(batch, variables, scan_
 
     from emma_jax.model import init_variables, with_kernel_layout
 
-    model = Emma(CONFIG, scan_layers=scan_layers)
+    model = Emma(CONFIG, Runtime(scan_layers=scan_layers))
     params = meta.unbox(init_variables(model, jax.random.PRNGKey(0))["params"]) if scan_layers else variables["params"]
     relaid_model, relaid = with_kernel_layout(model, params, "out_in")
     attention = lambda p: (p["decoder"]["layers"] if scan_layers else p["decoder"]["layers_0"])["self_attn"]
@@ -223,13 +223,13 @@ def test_out_in_kernel_layout_computes_the_same_function(batch, variables, scan_
     got = relaid_model.apply({"params": relaid}, **batch).logits
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     back_model, back = with_kernel_layout(relaid_model, relaid, "in_out")
-    assert back_model.kernel_layout == "in_out"
+    assert back_model.runtime.kernel_layout == "in_out"
     jax.tree.map(np.testing.assert_array_equal, back, params)
 
 
 def test_unknown_kernel_layout_is_refused(batch):
     with pytest.raises(ValueError, match="kernel_layout must be one of"):
-        Emma(CONFIG, kernel_layout="columns").init(jax.random.PRNGKey(0), **batch)
+        Emma(CONFIG, Runtime(kernel_layout="columns")).init(jax.random.PRNGKey(0), **batch)
 
 
 def test_relayout_names_a_parameter_the_model_lacks(variables):

@@ -6,16 +6,16 @@ import pytest
 from golden_utils import GOLDEN_CASES, load_golden, model_inputs
 
 from emma_jax.convert import from_torch_state_dict
-from emma_jax.model import Emma, with_kernel_layout
+from emma_jax.model import Emma, Runtime, with_kernel_layout
 
 TOLERANCE = 1e-4  # float32, at valid positions (issue 2)
 
 
-def golden_forward(golden_dir, name, kernel_layout="in_out", **model_kwargs):
+def golden_forward(golden_dir, name, kernel_layout="in_out", **runtime_fields):
     config, state_dict, arrays = load_golden(golden_dir, name)
-    scan = model_kwargs.get("scan_layers", False)
+    scan = runtime_fields.get("scan_layers", False)
     variables = from_torch_state_dict(state_dict, config, scan_layers=scan)
-    model, params = with_kernel_layout(Emma(config, **model_kwargs), variables["params"], kernel_layout)
+    model, params = with_kernel_layout(Emma(config, Runtime(**runtime_fields)), variables["params"], kernel_layout)
     outputs = jax.jit(lambda p, x: model.apply({"params": p}, **x, output_hidden_states=True))(params, model_inputs(arrays))
     return outputs, arrays
 

@@ -104,14 +104,14 @@ def test_accuracy_and_consistency_by_hand():
 @pytest.mark.slow
 def test_fine_tuning_run_scores_nlvr2_by_generation(tmp_path):
     from emma_jax.training import loop
-    from emma_jax.training.run_config import default_config
+    from emma_jax.training.run_config import default_config, evaluator
 
     c = default_config()
     c.model.preset = "emma-tiny"
     c.data.update(source="generated_nlvr2", num_examples=64, num_validation_examples=12, text_length=24, target_length=4,
                   objects_per_frame=6)
     c.train.update(num_steps=6, eval_every=6, checkpoint_every=6, log_every=3)
-    c.eval.generation = True
+    c.evals.generation = evaluator("generation")
     result = loop.train(c, str(tmp_path))
     assert result.step == 6
     report = json.loads((tmp_path / "eval" / "validation_step6.json").read_text())

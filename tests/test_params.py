@@ -7,7 +7,7 @@ import pytest
 
 from emma_jax import vocabulary
 from emma_jax.configs import EMMA_TINY
-from emma_jax.model import Emma, init_variables
+from emma_jax.model import Emma, Runtime, init_variables
 from emma_jax.model import params as model_params
 from emma_jax.training import components
 from emma_jax.training.run_config import default_config
@@ -24,7 +24,7 @@ def tiny_params(variant: str, seed: int = 0):
 def test_stack_and_unstack_are_inverse_and_match_the_scanned_model():
     params, config = tiny_params("base")
     stacked = model_params.stack_layers(params)
-    model_params.check_params(stacked, Emma(config, scan_layers=True))
+    model_params.check_params(stacked, Emma(config, Runtime(scan_layers=True)))
     back = model_params.unstack_layers(stacked)
     assert jax.tree.structure(back) == jax.tree.structure(params)
     for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params)):

@@ -41,7 +41,7 @@ def loss_and_grads_fn(model: Emma, batch):
 def test_remat_gives_the_same_loss_and_gradients(scan_layers, attention_impl):
     plain, _ = components.build_model(small_config(scan_layers, remat=False, attention_impl=attention_impl))
     rematted, _ = components.build_model(small_config(scan_layers, remat=True, attention_impl=attention_impl))
-    assert rematted.remat and not plain.remat
+    assert rematted.runtime.remat and not plain.runtime.remat
     batch = synthetic_batch(SHAPE, vocab_size=plain.config.vocab_size, seed=1)
     params = init_params(plain, batch, jax.random.PRNGKey(0))
     plain_fn, remat_fn = loss_and_grads_fn(plain, batch), loss_and_grads_fn(rematted, batch)

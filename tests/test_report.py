@@ -109,13 +109,13 @@ def test_grounding_rows_carry_the_boxes_of_the_frame_they_point_into():
 def test_a_run_with_generation_evaluators_writes_their_figures_and_its_plot(tmp_path):
     from emma_jax.training import loop
     from emma_jax.training.metric_writer import read_metrics
-    from emma_jax.training.run_config import default_config
+    from emma_jax.training.run_config import default_config, evaluator
 
     config = default_config()
     config.model.overrides = {"encoder_layers": 1, "decoder_layers": 1, "attention_window": [128]}
     config.data.update(num_examples=8, num_validation_examples=6, num_frames=1, num_objects=3, text_length=5, target_length=4)
     config.train.update(num_steps=4, log_every=2, eval_every=2, checkpoint_every=4, batch_size=8)
-    config.eval.generation = True
+    config.evals.generation = evaluator("generation")
     result = loop.train(config, tmp_path)
     assert (result.start_step, result.step, result.checkpoint) == (0, 4, str(tmp_path / "checkpoints" / "4"))
     records = {r["step"]: r for r in read_metrics(tmp_path / "metrics.jsonl")}

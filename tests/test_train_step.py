@@ -9,7 +9,7 @@ import pytest
 from emma_jax import vocabulary
 from emma_jax.configs import EMMA_TINY
 from emma_jax.data.batch import BatchShape, synthetic_batch
-from emma_jax.model import Emma
+from emma_jax.model import Emma, Runtime
 from emma_jax.training.optimizer import OptimizerConfig, make_optimizer
 from emma_jax.training.state import create_train_state, init_params
 from emma_jax.training.step import microbatch_grads, train_step
@@ -24,7 +24,7 @@ def _batch(config, seed=0):
 
 def _setup(dropout, steps, lr=1e-2):
     config = EMMA_TINY.replace(dropout=dropout)
-    model = Emma(config, scan_layers=True)
+    model = Emma(config, Runtime(scan_layers=True))
     batch = _batch(config)
     optimizer = make_optimizer(OptimizerConfig(peak_learning_rate=lr, total_steps=steps, warmup_steps=0.1, vocab_size=config.vocab_size))
     state = create_train_state(init_params(model, batch, jax.random.PRNGKey(0)), optimizer.tx, jax.random.PRNGKey(1))

@@ -575,12 +575,12 @@ def prepare(model: Emma, params: Mapping[str, Any]) -> tuple[Emma, Any]:
     The pair computes what (model, params) computes, up to the order of float32 summation.
     """
     model, params = with_kernel_layout(model, meta.unbox(params), "out_in")
-    return model, _matrices_in_compute_dtype(params, model.dtype)
+    return model, _matrices_in_compute_dtype(params, model.runtime.dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "config", "prefix_length", "search"))
 def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, constraint, *, config, prefix_length, search):
-    params = _matrices_in_compute_dtype(params, model.dtype)
+    params = _matrices_in_compute_dtype(params, model.runtime.dtype)
     encoder_states = _encode(model, params, inputs)
     encoder_mask = inputs["attention_mask"]
     if encoder_mask.ndim == 3:
@@ -591,7 +591,7 @@ def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, con
     process = functools.partial(process_logits, config=config, prefix_length=prefix_length, forbidden=forbidden, allowed=allowed)
     if search == "greedy":
         return _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process)
-    batch_axis = 1 if model.scan_layers else 0
+    batch_axis = 1 if model.runtime.scan_layers else 0
     return _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis, constraint)
 
 

@@ -8,8 +8,6 @@ batch axis first, or second under `scan_layers`), and the decoder keeps one `cac
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
@@ -17,25 +15,22 @@ from flax import linen as nn
 from emma_jax.configs import EmmaConfig
 from emma_jax.model.attention import cached_attention, dot_product_attention
 from emma_jax.model.layers import ExampleDropout, PositionTable, feed_forward, head_projection, layer_norm, output_projection
-
-Dtype = Any
+from emma_jax.model.runtime import Runtime
 
 
 class DecoderAttention(nn.Module):
     """Multi-head attention with q/k/v/out projections named as in BART."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
+    runtime: Runtime
     is_cross_attention: bool
     decode: bool = False
     max_decode_length: int | None = None
-    kernel_layout: str = "in_out"
 
     @nn.compact
     def __call__(self, y: jax.Array, keys_from: jax.Array, allowed: jax.Array, cache_index: jax.Array | None) -> jax.Array:
         cfg = self.config
-        kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype, kernel_layout=self.kernel_layout)
+        kw = dict(std=cfg.init_std, runtime=self.runtime)
         heads, head_dim = cfg.decoder_attention_heads, cfg.decoder_head_dim
         project = lambda name, h: head_projection(heads, head_dim, name=name, **kw)(h)
         query = project("q_proj", y) * head_dim**-0.5
@@ -74,21 +69,17 @@ class DecoderLayer(nn.Module):
     """y = LN(y + self_attn); y = LN(y + cross_attn); y = LN(y + ffn) (post-LN)."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
+    runtime: Runtime
     deterministic: bool
     decode: bool = False
     max_decode_length: int | None = None
-    kernel_layout: str = "in_out"
 
     @nn.compact
     def __call__(self, y, encoder_states, self_allowed, cross_allowed, example_ids, cache_index):
         cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        projection_kw = dict(kernel_layout=self.kernel_layout, **kw)
-        attn_kw = dict(decode=self.decode, max_decode_length=self.max_decode_length, **projection_kw)
+        attn_kw = dict(runtime=self.runtime, decode=self.decode, max_decode_length=self.max_decode_length)
         dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
-        norm = lambda name, h: layer_norm(eps=cfg.layer_norm_eps, name=name, **kw)(h)
+        norm = lambda name, h: layer_norm(eps=cfg.layer_norm_eps, runtime=self.runtime, name=name)(h)
 
         h = DecoderAttention(cfg, is_cross_attention=False, name="self_attn", **attn_kw)(y, y, self_allowed, cache_index)
         y = norm("self_attn_layer_norm", y + dropout(h))
@@ -104,7 +95,7 @@ class DecoderLayer(nn.Module):
             activation_dropout=cfg.activation_dropout,
             example_ids=example_ids,
             deterministic=self.deterministic,
-            **projection_kw,
+            runtime=self.runtime,
         )
         return norm("final_layer_norm", y + dropout(h))
 
@@ -138,11 +129,7 @@ class Decoder(nn.Module):
     """Token + position embedding, layernorm_embedding, then the layer stack."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
-    scan_layers: bool = False
-    remat: bool = False
-    kernel_layout: str = "in_out"
+    runtime: Runtime
 
     @nn.compact
     def __call__(
@@ -157,8 +144,7 @@ class Decoder(nn.Module):
         max_decode_length: int | None = None,
         output_hidden_states: bool = False,
     ) -> tuple[jax.Array, jax.Array | None]:
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        cfg, runtime = self.config, self.runtime
         batch, length = token_embeds.shape[:2]
 
         if decode:
@@ -174,21 +160,15 @@ class Decoder(nn.Module):
         cross_allowed = _cross_attention_allowed(cross_attention_mask, length, cache_index)
 
         position_embeds = PositionTable(
-            cfg.max_decoder_position_embeddings, cfg.d_model, cfg.init_std, name="embed_positions", **kw
+            cfg.max_decoder_position_embeddings, cfg.d_model, cfg.init_std, runtime, name="embed_positions"
         )(length, 0 if cache_index is None else cache_index, decode=decode)
-        y = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)(token_embeds + position_embeds[None])
+        y = layer_norm(eps=cfg.layer_norm_eps, runtime=runtime, name="layernorm_embedding")(token_embeds + position_embeds[None])
         y = ExampleDropout(cfg.dropout)(y, example_ids, deterministic)
 
-        layer_kw = dict(
-            deterministic=deterministic,
-            decode=decode,
-            max_decode_length=max_decode_length,
-            kernel_layout=self.kernel_layout,
-            **kw,
-        )
+        layer_kw = dict(runtime=runtime, deterministic=deterministic, decode=decode, max_decode_length=max_decode_length)
         args = (encoder_states, self_allowed, cross_allowed, example_ids, cache_index)
-        if self.scan_layers:
-            layer_cls = nn.remat(_ScanDecoderLayer) if self.remat else _ScanDecoderLayer
+        if runtime.scan_layers:
+            layer_cls = nn.remat(_ScanDecoderLayer) if runtime.remat else _ScanDecoderLayer
             stack = nn.scan(
                 layer_cls,
                 variable_axes={"params": 0, "cache": 0},
@@ -200,7 +180,7 @@ class Decoder(nn.Module):
             last, per_layer = stack(y, *args)
             return last, (jnp.concatenate([y[None], per_layer]) if output_hidden_states else None)
 
-        layer_cls = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        layer_cls = nn.remat(DecoderLayer) if runtime.remat else DecoderLayer
         hidden = [y]
         for j in range(cfg.decoder_layers):
             y = layer_cls(cfg, name=f"layers_{j}", **layer_kw)(y, *args)

@@ -8,8 +8,6 @@ and `final_logits_bias` (zeros in the original, never trained) is added to the l
 
 from __future__ import annotations
 
-from typing import Any
-
 import flax
 import jax
 import jax.numpy as jnp
@@ -21,8 +19,7 @@ from emma_jax.configs import EmmaConfig
 from emma_jax.model.decoder import Decoder
 from emma_jax.model.encoder import Encoder
 from emma_jax.model.layers import EMBED, VOCAB, ExampleDropout, dense, layer_norm, matmul_f32, read_rows_bitwise, zeros_init
-
-Dtype = Any
+from emma_jax.model.runtime import Runtime
 
 
 @flax.struct.dataclass
@@ -52,50 +49,42 @@ class VisualEmbedding(nn.Module):
     """LN(Linear(features) + added embeddings), then dropout: a scene or object token."""
 
     config: EmmaConfig
+    runtime: Runtime
     features_axis: str
-    dtype: Dtype
-    param_dtype: Dtype
-    kernel_layout: str = "in_out"
 
     @nn.compact
     def __call__(self, features, added_embeds, example_ids, deterministic):
         cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        project = dense(
-            cfg.d_model, self.features_axis, EMBED, std=cfg.init_std, kernel_layout=self.kernel_layout, name="obj_embedding", **kw
-        )
+        project = dense(cfg.d_model, self.features_axis, EMBED, std=cfg.init_std, runtime=self.runtime, name="obj_embedding")
         x = project(features)
-        x = layer_norm(eps=cfg.layer_norm_eps, name="layer_norm", **kw)(x + added_embeds)
+        x = layer_norm(eps=cfg.layer_norm_eps, runtime=self.runtime, name="layer_norm")(x + added_embeds)
         return ExampleDropout(cfg.dropout)(x, example_ids, deterministic)
 
 
 class Emma(nn.Module):
-    """EMMA: `apply(variables, **inputs)`; `encode` and `decode` are usable as apply methods."""
+    """EMMA: `apply(variables, **inputs)`; `encode` and `decode` are usable as apply methods.
+
+    `config` is the architecture, `runtime` how it computes (dtypes, scan, remat, attention
+    implementation, kernel layout), and `vocab_pad_multiple` rounds the vocabulary rows up.
+    """
 
     config: EmmaConfig
-    dtype: Dtype = jnp.float32
-    param_dtype: Dtype = jnp.float32
-    scan_layers: bool = False
-    remat: bool = False
+    runtime: Runtime = Runtime()
     vocab_pad_multiple: int = 1
-    attention_impl: str = "dense"  # "banded": O(S·window) encoder attention, same result; "auto": by length
-    kernel_layout: str = "in_out"  # or "out_in", torch's (out, in), for decoding: `params.with_kernel_layout`
 
     def setup(self):
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        cfg, runtime = self.config, self.runtime
         vocab = padded_vocab_size(cfg.vocab_size, self.vocab_pad_multiple)
         self.word_embeddings = nn.Embed(
-            vocab, cfg.d_model, embedding_init=_word_embedding_init(cfg.init_std, cfg.pad_token_id), **kw
-        )
-        self.final_logits_bias = self.param("final_logits_bias", zeros_init((VOCAB,)), (vocab,), self.param_dtype)
-        projection_kw = dict(kernel_layout=self.kernel_layout, **kw)
-        self.image_position_projection = dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, **projection_kw)
-        self.scene_embeddings = VisualEmbedding(cfg, "scene_features", **projection_kw)
-        self.object_embeddings = VisualEmbedding(cfg, "object_features", **projection_kw)
-        stack_kw = dict(scan_layers=self.scan_layers, remat=self.remat, **projection_kw)
-        self.encoder = Encoder(cfg, attention_impl=self.attention_impl, **stack_kw)
-        self.decoder = Decoder(cfg, **stack_kw)
+            vocab, cfg.d_model, embedding_init=_word_embedding_init(cfg.init_std, cfg.pad_token_id),
+            dtype=runtime.dtype, param_dtype=runtime.param_dtype,
+        )  # fmt: skip
+        self.final_logits_bias = self.param("final_logits_bias", zeros_init((VOCAB,)), (vocab,), runtime.param_dtype)
+        self.image_position_projection = dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, runtime=runtime)
+        self.scene_embeddings = VisualEmbedding(cfg, runtime, "scene_features")
+        self.object_embeddings = VisualEmbedding(cfg, runtime, "object_features")
+        self.encoder = Encoder(cfg, runtime)
+        self.decoder = Decoder(cfg, runtime)
 
     def encode(
         self,
@@ -119,14 +108,14 @@ class Emma(nn.Module):
         embed = self.word_embeddings
         project = self.image_position_projection
         scene = self.scene_embeddings(
-            scene_features.astype(self.dtype),
-            embed(scene_frame_tokens) + project(scene_coordinates.astype(self.dtype)),
+            scene_features.astype(self.runtime.dtype),
+            embed(scene_frame_tokens) + project(scene_coordinates.astype(self.runtime.dtype)),
             example_ids,
             deterministic,
         )
         objects = self.object_embeddings(
-            object_features.astype(self.dtype),
-            embed(visual_token_ids) + embed(object_frame_tokens) + project(object_coordinates.astype(self.dtype)),
+            object_features.astype(self.runtime.dtype),
+            embed(visual_token_ids) + embed(object_frame_tokens) + project(object_coordinates.astype(self.runtime.dtype)),
             example_ids,
             deterministic,
         )
@@ -183,12 +172,12 @@ class Emma(nn.Module):
         if not decode:
             return self.word_embeddings(ids)
         rows = read_rows_bitwise(self.word_embeddings.embedding, lambda table: jnp.take(table, ids, axis=0))
-        return rows.astype(self.dtype)
+        return rows.astype(self.runtime.dtype)
 
     def lm_logits(self, hidden: jax.Array) -> jax.Array:
         """hidden · E^T + final_logits_bias in float32, vocabulary padding removed."""
-        table = self.word_embeddings.embedding.astype(self.dtype)
-        flat = matmul_f32(hidden.reshape(-1, hidden.shape[-1]).astype(self.dtype), table, transposed=True)
+        table = self.word_embeddings.embedding.astype(self.runtime.dtype)
+        flat = matmul_f32(hidden.reshape(-1, hidden.shape[-1]).astype(self.runtime.dtype), table, transposed=True)
         logits = flat.reshape(hidden.shape[:-1] + (-1,)) + self.final_logits_bias.astype(jnp.float32)
         return logits[..., : self.config.vocab_size]
 

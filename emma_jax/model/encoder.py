@@ -2,35 +2,31 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
 from emma_jax.configs import EmmaConfig
-from emma_jax.model import attention
+from emma_jax.model.attention import EncoderMasks, encoder_masks, longformer_attention, resolve_impl
 from emma_jax.model.layers import ExampleDropout, PositionTable, feed_forward, head_projection, layer_norm, output_projection
+from emma_jax.model.runtime import Runtime
 
-Dtype = Any
 LOCAL_PROJECTIONS = ("query", "key", "value")
 GLOBAL_PROJECTIONS = ("query_global", "key_global", "value_global")
 
 
 class EncoderSelfAttention(nn.Module):
-    """Longformer self-attention with separate projections for global (text) queries."""
+    """Longformer self-attention with separate projections for global (text) queries;
+    `runtime.attention_impl` is resolved ("dense" or "banded")."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
+    runtime: Runtime
     text_length: int  # the last positions: the only ones that can be global
-    impl: str = "dense"
-    kernel_layout: str = "in_out"
 
     @nn.compact
-    def __call__(self, x: jax.Array, masks: attention.EncoderMasks, attention_window: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, masks: EncoderMasks, attention_window: jax.Array) -> jax.Array:
         cfg = self.config
-        kw = dict(std=cfg.init_std, dtype=self.dtype, param_dtype=self.param_dtype, kernel_layout=self.kernel_layout)
+        kw = dict(std=cfg.init_std, runtime=self.runtime)
         project = lambda name, h: head_projection(cfg.encoder_attention_heads, cfg.encoder_head_dim, name=name, **kw)(h)
         scale = cfg.encoder_head_dim**-0.5
 
@@ -38,12 +34,12 @@ class EncoderSelfAttention(nn.Module):
             q, k, v = project(names[0], query_source), project(names[1], x), project(names[2], x)
             return q * scale, k, v  # the bias is added before scaling, as in the original
 
-        out = attention.longformer_attention(
+        out = longformer_attention(
             qkv(LOCAL_PROJECTIONS, x),
             qkv(GLOBAL_PROJECTIONS, x[:, -self.text_length :]),  # global tokens are text tokens
             masks,
             attention_window,
-            impl=self.impl,
+            impl=self.runtime.attention_impl,
             max_global_tokens=self.text_length,
         )
         return output_projection(cfg.d_model, name="output", **kw)(out)
@@ -53,26 +49,19 @@ class EncoderLayer(nn.Module):
     """x = LN(x + attn(x)); x = LN(x + ffn(x)) (post-LN, as LED)."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
+    runtime: Runtime  # attention_impl resolved
     deterministic: bool
     text_length: int
-    attention_impl: str = "dense"
     static_window: int | None = None  # overrides the `attention_window` argument (banded needs it static)
-    kernel_layout: str = "in_out"
 
     @nn.compact
     def __call__(self, x, masks, example_ids, attention_window):
         cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        projection_kw = dict(kernel_layout=self.kernel_layout, **kw)
         dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, self.deterministic)
         window = attention_window if self.static_window is None else self.static_window
-        attn = EncoderSelfAttention(
-            cfg, text_length=self.text_length, impl=self.attention_impl, name="self_attn", **projection_kw
-        )
+        attn = EncoderSelfAttention(cfg, self.runtime, text_length=self.text_length, name="self_attn")
         h = attn(x, masks, window)
-        x = layer_norm(eps=cfg.layer_norm_eps, name="self_attn_layer_norm", **kw)(x + dropout(h))
+        x = layer_norm(eps=cfg.layer_norm_eps, runtime=self.runtime, name="self_attn_layer_norm")(x + dropout(h))
         h = feed_forward(
             x,
             hidden_dim=cfg.encoder_ffn_dim,
@@ -81,9 +70,9 @@ class EncoderLayer(nn.Module):
             activation_dropout=cfg.activation_dropout,
             example_ids=example_ids,
             deterministic=self.deterministic,
-            **projection_kw,
+            runtime=self.runtime,
         )
-        return layer_norm(eps=cfg.layer_norm_eps, name="final_layer_norm", **kw)(x + dropout(h))
+        return layer_norm(eps=cfg.layer_norm_eps, runtime=self.runtime, name="final_layer_norm")(x + dropout(h))
 
 
 class _ScanEncoderLayer(EncoderLayer):
@@ -98,12 +87,7 @@ class Encoder(nn.Module):
     """Text embedding, [scene | objects | text] concatenation and the layer stack."""
 
     config: EmmaConfig
-    dtype: Dtype
-    param_dtype: Dtype
-    scan_layers: bool = False
-    remat: bool = False
-    attention_impl: str = "dense"
-    kernel_layout: str = "in_out"
+    runtime: Runtime
 
     @nn.compact
     def __call__(
@@ -117,32 +101,25 @@ class Encoder(nn.Module):
         deterministic: bool,
         output_hidden_states: bool = False,
     ) -> tuple[jax.Array, jax.Array | None]:
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        cfg, runtime = self.config, self.runtime
         dropout = lambda h: ExampleDropout(cfg.dropout)(h, example_ids, deterministic)
-        layernorm_embedding = layer_norm(eps=cfg.layer_norm_eps, name="layernorm_embedding", **kw)
+        layernorm_embedding = layer_norm(eps=cfg.layer_norm_eps, runtime=runtime, name="layernorm_embedding")
 
         text_length = text_token_embeds.shape[1]
         positions = PositionTable(
-            cfg.max_encoder_position_embeddings, cfg.d_model, cfg.init_std, name="embed_text_positions", **kw
+            cfg.max_encoder_position_embeddings, cfg.d_model, cfg.init_std, runtime, name="embed_text_positions"
         )(text_length)
         # Text goes through layernorm_embedding here and again on the whole sequence (ref. §3.2).
         text = dropout(layernorm_embedding(text_token_embeds + positions[None]))
-        x = jnp.concatenate([scene_embeds, object_embeds, text], axis=1).astype(self.dtype)
+        x = jnp.concatenate([scene_embeds, object_embeds, text], axis=1).astype(runtime.dtype)
         x = dropout(layernorm_embedding(x))
 
-        masks = attention.encoder_masks(attention_mask, global_attention_mask)
-        impl = attention.resolve_impl(self.attention_impl, x.shape[1], cfg.attention_window, scanned=self.scan_layers)
-        layer_kw = dict(
-            deterministic=deterministic,
-            attention_impl=impl,
-            text_length=text_length,
-            kernel_layout=self.kernel_layout,
-            **kw,
-        )
-        if self.scan_layers:
+        masks = encoder_masks(attention_mask, global_attention_mask)
+        impl = resolve_impl(runtime.attention_impl, x.shape[1], cfg.attention_window, scanned=runtime.scan_layers)
+        layer_kw = dict(runtime=runtime.replace(attention_impl=impl), deterministic=deterministic, text_length=text_length)
+        if runtime.scan_layers:
             layer_kw["static_window"] = self._static_scan_window(impl)
-            layer_cls = nn.remat(_ScanEncoderLayer) if self.remat else _ScanEncoderLayer
+            layer_cls = nn.remat(_ScanEncoderLayer) if runtime.remat else _ScanEncoderLayer
             stack = nn.scan(
                 layer_cls,
                 variable_axes={"params": 0},
@@ -156,7 +133,7 @@ class Encoder(nn.Module):
             hidden = jnp.concatenate([x[None], per_layer]) if output_hidden_states else None
             return last, hidden
 
-        layer_cls = nn.remat(EncoderLayer) if self.remat else EncoderLayer
+        layer_cls = nn.remat(EncoderLayer) if runtime.remat else EncoderLayer
         hidden = [x]
         for i, window in enumerate(cfg.attention_window):
             # The window as an attribute stays a Python int under nn.remat, which traces call arguments.

@@ -1,19 +1,20 @@
 """Small building blocks shared by the encoder and decoder: projections, layer norms, dropout.
 
 Every parameter carries logical axis names (see `docs/design.md`) so that training can shard
-them with one rules table; compute dtype and parameter dtype are separate on every layer.
+them with one rules table; each layer reads its compute and parameter dtypes and kernel layout
+from the model's `Runtime`.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-Dtype = Any
+from emma_jax.model.runtime import Runtime
 
 # Logical axis names of parameters and key activations.
 VOCAB, EMBED, HEADS, KV, MLP = "vocab", "embed", "heads", "kv", "mlp"
@@ -29,7 +30,6 @@ def zeros_init(axes: Sequence[str]):
     return nn.with_logical_partitioning(nn.initializers.zeros_init(), tuple(axes))
 
 
-KERNEL_LAYOUTS = ("in_out", "out_in")  # kernel (*in, *features), or (*features, *in) as torch's Linear weight
 _MIN_BFLOAT16_ROWS = 4
 
 
@@ -90,7 +90,7 @@ class Projection(nn.Module):
 
     Kernel (*in, *features) with logical axes `kernel_axes` under the "in_out" layout, or
     (*features, *in) with the axes in that order under "out_in" (inference; see
-    `Emma.kernel_layout`); bias (*features); computed as one 2-D `flat_matmul`. The torch Linear
+    `Runtime.kernel_layout`); bias (*features); computed as one 2-D `flat_matmul`. The torch Linear
     layers (kernel = weight.T) and the attention projections are all this; see `dense`,
     `head_projection` and `output_projection`.
     """
@@ -98,63 +98,51 @@ class Projection(nn.Module):
     features: tuple[int, ...]
     kernel_axes: tuple[str, ...]
     std: float
-    dtype: Dtype
-    param_dtype: Dtype
-    kernel_layout: str = "in_out"
+    runtime: Runtime
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        if self.kernel_layout not in KERNEL_LAYOUTS:
-            raise ValueError(f"kernel_layout must be one of {KERNEL_LAYOUTS}, got {self.kernel_layout!r}")
         num_in = len(self.kernel_axes) - len(self.features)
         batch_shape, in_shape = x.shape[: x.ndim - num_in], x.shape[x.ndim - num_in :]
-        transposed = self.kernel_layout == "out_in"
+        transposed = self.runtime.kernel_layout == "out_in"
         in_axes, out_axes = self.kernel_axes[:num_in], self.kernel_axes[num_in:]
         if transposed:
             shape, axes = self.features + in_shape, out_axes + in_axes
         else:
             shape, axes = in_shape + self.features, in_axes + out_axes
-        kernel = self.param("kernel", normal_init(self.std, axes), shape, self.param_dtype)
-        bias = self.param("bias", zeros_init(out_axes), self.features, self.param_dtype)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        kernel = self.param("kernel", normal_init(self.std, axes), shape, self.runtime.param_dtype)
+        bias = self.param("bias", zeros_init(out_axes), self.features, self.runtime.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.runtime.dtype)
         matrix = kernel.reshape((bias.size, -1) if transposed else (-1, bias.size))
         flat = flat_matmul(x.reshape(batch_shape + (-1,)), matrix, transposed=transposed)
         return (flat + bias.reshape(-1)).reshape(batch_shape + self.features)
 
 
-def dense(
-    features: int, in_axis: str, out_axis: str, *, std: float, dtype: Dtype, param_dtype: Dtype,
-    kernel_layout: str = "in_out", name: str | None = None,
-) -> Projection:  # fmt: skip
+def dense(features: int, in_axis: str, out_axis: str, *, std: float, runtime: Runtime, name: str | None = None) -> Projection:
     """A Linear layer: (…, D) -> (…, features), kernel (D, features)."""
-    return Projection((features,), (in_axis, out_axis), std, dtype, param_dtype, kernel_layout, name=name)
+    return Projection((features,), (in_axis, out_axis), std, runtime, name=name)
 
 
-def head_projection(
-    num_heads: int, head_dim: int, *, std: float, dtype: Dtype, param_dtype: Dtype,
-    kernel_layout: str = "in_out", name: str | None = None,
-) -> Projection:  # fmt: skip
+def head_projection(num_heads: int, head_dim: int, *, std: float, runtime: Runtime, name: str | None = None) -> Projection:
     """D -> (heads, head_dim): a query, key or value projection, kernel (D, heads, head_dim)."""
-    return Projection((num_heads, head_dim), (EMBED, HEADS, KV), std, dtype, param_dtype, kernel_layout, name=name)
+    return Projection((num_heads, head_dim), (EMBED, HEADS, KV), std, runtime, name=name)
 
 
-def output_projection(
-    features: int, *, std: float, dtype: Dtype, param_dtype: Dtype, kernel_layout: str = "in_out", name: str | None = None
-) -> Projection:
+def output_projection(features: int, *, std: float, runtime: Runtime, name: str | None = None) -> Projection:
     """(heads, head_dim) -> D: the attention output projection, kernel (heads, head_dim, D).
 
     As one flat matmul: in the decoding loop XLA:CPU ran `nn.DenseGeneral`'s two-axis
     `dot_general` 1.8x slower (65 vs 35 µs at batch 16).
     """
-    return Projection((features,), (HEADS, KV, EMBED), std, dtype, param_dtype, kernel_layout, name=name)
+    return Projection((features,), (HEADS, KV, EMBED), std, runtime, name=name)
 
 
-def layer_norm(*, eps: float, dtype: Dtype, param_dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
+def layer_norm(*, eps: float, runtime: Runtime, name: str | None = None) -> nn.LayerNorm:
     """LayerNorm with float32 statistics (eps 1e-5 as in the original, not Flax's 1e-6)."""
     return nn.LayerNorm(
         epsilon=eps,
-        dtype=dtype,
-        param_dtype=param_dtype,
+        dtype=runtime.dtype,
+        param_dtype=runtime.param_dtype,
         use_fast_variance=False,
         force_float32_reductions=True,
         scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (EMBED,)),
@@ -186,15 +174,14 @@ class PositionTable(nn.Module):
     num_positions: int
     features: int
     std: float
-    dtype: Dtype
-    param_dtype: Dtype
+    runtime: Runtime
 
     @nn.compact
     def __call__(self, length: int, start: jax.Array | int = 0, *, decode: bool = False) -> jax.Array:
         """Rows [start, start + length); `decode` reads them bitwise (`read_rows_bitwise`)."""
-        table = self.param("embedding", normal_init(self.std, (POSITIONS, EMBED)), (self.num_positions, self.features), self.param_dtype)
+        table = self.param("embedding", normal_init(self.std, (POSITIONS, EMBED)), (self.num_positions, self.features), self.runtime.param_dtype)
         read = lambda t: jax.lax.dynamic_slice_in_dim(t, start, length, axis=0)
-        return (read_rows_bitwise(table, read) if decode else read(table)).astype(self.dtype)
+        return (read_rows_bitwise(table, read) if decode else read(table)).astype(self.runtime.dtype)
 
 
 def gelu(x: jax.Array) -> jax.Array:
@@ -230,12 +217,10 @@ def feed_forward(
     activation_dropout: float,
     example_ids: jax.Array,
     deterministic: bool,
-    dtype: Dtype,
-    param_dtype: Dtype,
-    kernel_layout: str = "in_out",
+    runtime: Runtime,
 ) -> jax.Array:
     """fc2(gelu(fc1 x)); call inside a compact method, so `fc1`/`fc2` belong to the caller."""
-    kw = dict(std=std, dtype=dtype, param_dtype=param_dtype, kernel_layout=kernel_layout)
+    kw = dict(std=std, runtime=runtime)
     h = gelu(dense(hidden_dim, EMBED, MLP, name="fc1", **kw)(x))
     h = ExampleDropout(activation_dropout)(h, example_ids, deterministic)
     return dense(model_dim, MLP, EMBED, name="fc2", **kw)(h)

@@ -142,13 +142,13 @@ def _param_axis_names(model: Emma) -> dict[tuple, tuple[str, ...]]:
 
 
 def with_kernel_layout(model: Emma, params: Any, kernel_layout: str) -> tuple[Emma, Any]:
-    """`model` under another `kernel_layout`, and `params` (unboxed) with each kernel's axes moved to it.
+    """`model` under another `Runtime.kernel_layout`, and `params` (unboxed) with each kernel's axes moved to it.
 
     Axes are matched by their logical names, so the same function undoes it. The two pairs
     compute the same function; only the matmuls' operand layout differs.
     """
-    target = model.clone(kernel_layout=kernel_layout)
-    if kernel_layout == model.kernel_layout:
+    target = model.clone(runtime=model.runtime.replace(kernel_layout=kernel_layout))
+    if kernel_layout == model.runtime.kernel_layout:
         return target, params
     source_names, target_names = _param_axis_names(model), _param_axis_names(target)
 

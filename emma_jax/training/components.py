@@ -16,7 +16,7 @@ import numpy as np
 from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data.pipeline import Batch
-from emma_jax.model import Emma, init_variables
+from emma_jax.model import Emma, Runtime, init_variables
 from emma_jax.model import params as model_params
 from emma_jax.training import parallel
 from emma_jax.training.losses import LossTerms
@@ -29,16 +29,8 @@ from emma_jax.training.step import eval_step, train_step
 def build_model(config: ml_collections.ConfigDict) -> tuple[Emma, EmmaConfig]:
     cfg = model_config(config)
     m = config.model
-    model = Emma(
-        cfg,
-        dtype=jnp.dtype(m.dtype),
-        param_dtype=jnp.dtype(m.param_dtype),
-        scan_layers=m.scan_layers,
-        remat=m.remat,
-        attention_impl=m.attention_impl,
-        vocab_pad_multiple=m.vocab_pad_multiple,
-    )
-    return model, cfg
+    runtime = Runtime(m.dtype, m.param_dtype, scan_layers=m.scan_layers, remat=m.remat, attention_impl=m.attention_impl)
+    return Emma(cfg, runtime, vocab_pad_multiple=m.vocab_pad_multiple), cfg
 
 
 @dataclasses.dataclass
@@ -175,7 +167,7 @@ def with_init_params(setup: Setup, state: TrainState, init: InitParams, seed: in
     else:
         target = vocabulary.variant_for_size(vocab_size)
         params, _ = model_params.resize_vocabulary(init.params, init.config, target, seed=seed, vocab_pad_multiple=multiple)
-    if setup.model.scan_layers:
+    if setup.model.runtime.scan_layers:
         params = model_params.stack_layers(params)
     model_params.check_params(params, setup.model)
     host = jax.device_get(host_state(setup, state))

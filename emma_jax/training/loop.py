@@ -21,6 +21,7 @@ import optax
 
 from emma_jax import files
 from emma_jax.errors import RunError
+from emma_jax.evaluation import evaluate
 from emma_jax.training import checkpoints, components, evaluators, inputs, parallel, preemption, report
 from emma_jax.training.components import InitParams, device_state, host_state
 from emma_jax.training.metric_writer import MetricWriter
@@ -105,7 +106,8 @@ def train(
     step = start_step = int(jax.device_get(host_state(setup, state).step))
     writer = MetricWriter(workdir, resume_step=step)
     last_saved = restored.step if restored is not None else None
-    generate = evaluators.generation_evaluator(config, setup, validation, workdir)
+    placement = evaluators.Placement(setup.eval_fn, setup.to_device, setup.pmap)
+    run_evaluators = evaluators.training_evaluators(config, setup.model, placement, validation, workdir)
     clock = report.StepClock()
 
     losses: dict[int, float] = {}
@@ -175,10 +177,11 @@ def train(
                     flush()
                 if evaluated:
                     with clock.paused():
-                        writer.write(step, evaluators.evaluate_loss(setup, state.params, validation.batches))
-                        if generate is not None:
-                            logger.info("step %d: decoding the validation split", step)
-                            writer.write(step, generate(step, state))
+                        for evaluator in run_evaluators:
+                            outcome = evaluator(step, state.params)
+                            writer.write(step, outcome.scalars)
+                            if outcome.report is not None:
+                                evaluate.write_report_files(outcome.report, workdir)
                 if logged or evaluated:
                     writer.sync()  # this step's line is written before its checkpoint
                 if evaluated:

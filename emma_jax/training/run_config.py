@@ -8,6 +8,8 @@ refuses to resume a workdir's checkpoints with changes outside `SAFE_TO_CHANGE`.
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import json
 import logging
 from typing import Any, Iterable, Mapping
@@ -31,6 +33,72 @@ DATA_SOURCES = ("synthetic", "generated", "tfds") + DOWNSTREAM_SOURCES + NLVR2_S
 MIXING = ("example", "epoch", "batch")
 DTYPES = ("float32", "bfloat16")
 DTC_RECIPES = ("paper", "original")  # configs/dtc_*.py: the paper's settings, or the original's
+
+
+EVALUATOR_KINDS = ("loss", "generation", "dtc")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluatorSpec:
+    """One entry of `config.evals`. The decoding settings (all but `name` and `kind`) apply to the
+    decoding kinds; 0 in `num_beams` / `max_length` means the source's default (beams: 1, or
+    `downstream.num_beams`; decoder length with its start token: the target length + 1)."""
+
+    name: str
+    kind: str
+    num_beams: int = 0
+    max_length: int = 0
+    min_length: int = 0
+    length_penalty: float = 1.0
+    samples_per_task: int = 5  # predictions per task in eval/<label>_step<N>_samples.{txt,html}
+
+    def label(self, split: str) -> str:
+        """The split name its files and scalars carry: `split`, or `split-name` for an evaluator
+        not named after its kind (e.g. a second decoding of the same split)."""
+        return split if self.name == self.kind else f"{split}-{self.name}"
+
+
+_SPEC_SETTINGS = tuple(f.name for f in dataclasses.fields(EvaluatorSpec) if f.name not in ("name", "kind"))
+
+
+def evaluator(kind: str, **settings) -> dict[str, Any]:
+    """A `config.evals` entry: `kind` and, for the decoding kinds, every setting (defaults unless given)."""
+    if kind == "loss":
+        return {"kind": kind, **settings}
+    defaults = {f.name: f.default for f in dataclasses.fields(EvaluatorSpec) if f.name in _SPEC_SETTINGS}
+    return {"kind": kind, **defaults, **settings}
+
+
+def _evaluator_problems(config: ml_collections.ConfigDict) -> list[str]:
+    """What is wrong with `config.evals`: kinds, setting names, kinds the data source cannot feed."""
+    problems = []
+    downstream = config.data.source in DOWNSTREAM_SOURCES
+    for name, entry in config.evals.items():
+        where = f"evals.{name}"
+        if not isinstance(entry, (Mapping, ml_collections.ConfigDict)) or entry.get("kind") not in EVALUATOR_KINDS:
+            kind = entry.get("kind") if isinstance(entry, (Mapping, ml_collections.ConfigDict)) else entry
+            problems.append(f"{where} must be a dict with kind one of {EVALUATOR_KINDS}, got kind {kind!r}")
+            continue
+        kind = entry["kind"]
+        allowed = () if kind == "loss" else _SPEC_SETTINGS
+        for key in sorted(set(entry.keys()) - {"kind", *allowed}):
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            problems.append(f"{where}: unknown setting {key!r} for kind {kind!r}{hint}; settings: {list(allowed)}")
+        if kind == "generation" and downstream:
+            problems.append(f"{where}: kind 'generation' scores the pretraining and NLVR2 tasks; a DTC run ({config.data.source}) uses kind 'dtc'")
+        if kind == "dtc" and not downstream:
+            problems.append(f"{where}: kind 'dtc' needs a DTC data.source {DOWNSTREAM_SOURCES}, got {config.data.source!r}")
+        for key in ("num_beams", "max_length", "min_length", "samples_per_task"):
+            if entry.get(key, 0) < 0:
+                problems.append(f"{where}.{key} must be >= 0, got {entry[key]}")
+    return problems
+
+
+def evaluator_specs(config: ml_collections.ConfigDict) -> list[EvaluatorSpec]:
+    """`config.evals` as specs (validate checks them first): the loss first, then by kind and name."""
+    specs = [EvaluatorSpec(name=name, **dict(entry)) for name, entry in config.evals.items()]
+    return sorted(specs, key=lambda s: (EVALUATOR_KINDS.index(s.kind), s.name))
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -82,13 +150,13 @@ def default_config() -> ml_collections.ConfigDict:
         checkpoint_every=50,
         keep_checkpoints=3,
     )
-    c.eval = dict(
-        # At each validation step (train.eval_every) and at the end: decode the validation split
-        # and score every task (emma_jax.evaluation.evaluate), as launch/eval.py does on a checkpoint.
-        generation=False,
-        num_beams=1,
-        samples_per_task=5,  # predictions per task in eval/<split>_step<N>_samples.{txt,html}
-    )
+    # What the loop runs every train.eval_every steps and at the end, and launch/eval.py runs on a
+    # checkpoint (emma_jax.training.evaluators): name -> {"kind": ..., settings}. Kinds: "loss"
+    # (validation loss per task), "generation" (decode the validation split and score every
+    # pretraining or NLVR2 task against its references), "dtc" (CR / AE / VG of a DTC run).
+    # Decoding kinds take the EvaluatorSpec fields; `evaluator` writes them all, so that each can
+    # be overridden on the command line (--config.evals.generation.num_beams=4).
+    c.evals = {"loss": evaluator("loss")}
     c.optimizer = dict(
         peak_learning_rate=1e-4,
         schedule_steps=0,  # length of the warm-up + decay schedule; 0: train.num_steps
@@ -115,6 +183,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.compilation_cache_dir = ""
     c.lock()
     c.model.overrides.unlock()  # any EmmaConfig field; checked by EmmaConfig.from_dict
+    c.evals.unlock()  # config files add evaluators; checked by evaluator_specs
     return c
 
 
@@ -148,7 +217,7 @@ SAFE_TO_CHANGE = (
     "train.eval_every",
     "train.checkpoint_every",
     "train.keep_checkpoints",
-    "eval",
+    "evals",
     "optimizer.schedule_steps",
     "downstream.init_checkpoint",  # read by a fresh run only
     "compilation_cache_dir",
@@ -192,7 +261,7 @@ def _unknown_keys(config: Any, reference: Any, prefix: str = "") -> list[str]:
         name = f"{prefix}{key}"
         if key not in reference:
             unknown.append(name)
-        elif isinstance(reference[key], ml_collections.ConfigDict) and key != "overrides":
+        elif isinstance(reference[key], ml_collections.ConfigDict) and key not in ("overrides", "evals"):
             unknown += _unknown_keys(config[key], reference[key], name + ".")
     return unknown
 
@@ -267,10 +336,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
             problems.append(f"downstream.tasks must be some of {DOWNSTREAM_TASK_NAMES}, got {list(config.downstream.tasks)}")
         if config.downstream.max_frames < 1:
             problems.append(f"downstream.max_frames must be positive, got {config.downstream.max_frames}")
-    if config.eval.generation and config.data.source in DOWNSTREAM_SOURCES:
-        problems.append("eval.generation covers the pretraining tasks; score a DTC run with launch/eval.py")
-    if config.eval.num_beams < 1:
-        problems.append(f"eval.num_beams must be at least 1, got {config.eval.num_beams}")
+    problems += _evaluator_problems(config)
     if config.parallel.mode == "pmap" and config.parallel.model != 1:
         problems.append("parallel.mode='pmap' is data parallel only: parallel.model must be 1")
     try:
