@@ -62,6 +62,9 @@ def inputs(tmp_path_factory, fixtures_dir) -> dict[str, str]:
         write_features(read_instances(fixtures_dir / DB_DIR / f"simbot_instructions_{split}.db"), features)
     arena = root / "arena_definitions.json"
     arena.write_text(json.dumps({"asset_to_label": {}, "special_asset_to_readable_name": {}, "label_to_idx": {}}))
+    synonyms, manifest = root / "asset_synonyms_emnlp.json", root / "ObjectManifest.json"
+    synonyms.write_text(json.dumps({"Apple": ["Apple", "Fruit"]}))
+    manifest.write_text(json.dumps({"apple": {"ObjectID": "Apple", "ObjectProperties": ["PICKUPABLE"]}}))
     write_directory(synthetic.synthetic_instances(8, seed=3), root / "directory")
     text = root / "pretraining_text.txt"
     vocabulary_words = json.loads((fixtures_dir / "heriot-watt" / "emma-base" / "vocab.json").read_text())
@@ -96,6 +99,8 @@ def inputs(tmp_path_factory, fixtures_dir) -> dict[str, str]:
         "--config.downstream.valid_db=VALID.db": f"--config.downstream.valid_db={db / 'simbot_instructions_valid.db'}",
         "--config.downstream.features_dir=FEATURES": f"--config.downstream.features_dir={features}",
         "--config.downstream.arena_definitions=arena_definitions.json": f"--config.downstream.arena_definitions={arena}",
+        "--config.downstream.asset_synonyms=asset_synonyms_emnlp.json": f"--config.downstream.asset_synonyms={synonyms}",
+        "--config.downstream.object_manifest=ObjectManifest.json": f"--config.downstream.object_manifest={manifest}",
         "--input=RUN_DIR": f"--input={root}/runs/unified",
         "--output=OUT": f"--output={root}/out",
         "--input=FILE.ckpt": f"--input={root}/out/combined.ckpt",

@@ -57,6 +57,7 @@ class FormatSettings:
     negative_proba: float = 0.5
     missing_inventory_proba: tuple[float, float] = (0.0, 0.0)
     temporal_masks: bool = False
+    writer: ds.InstructionWriter | None = None  # paraphrases and CDF instructions (training only)
 
 
 @dataclasses.dataclass
@@ -160,7 +161,7 @@ def format_item(
     instance = split.instances[item.instance]
     frames = split.action_frames(item.instance)
     common = dict(rng=rng, shuffle_objects=settings.shuffle_objects and rng is not None, temporal=settings.temporal_masks,
-                  max_text_tokens=settings.max_text_tokens)  # fmt: skip
+                  max_text_tokens=settings.max_text_tokens, writer=settings.writer)  # fmt: skip
     if item.task == ds.ACTION_TASK:
         window = dataclasses.replace(
             instance,

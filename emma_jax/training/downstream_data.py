@@ -24,6 +24,7 @@ from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.data import downstream_pipeline as dp
 from emma_jax.data.batch import EvalBatches
+from emma_jax.data.sources.arena import ArenaWords
 from emma_jax.data.sources.simbot import ObjectNames, parse_instance, read_instances
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import Tokenizer, load_tokenizer
@@ -101,7 +102,27 @@ def _items(config: ml_collections.ConfigDict, split: dp.DownstreamSplit) -> list
     return dp.split_items(split.instances, split.names, config.downstream.tasks, config.downstream.max_frames)
 
 
-def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
+def instruction_writer(config: ml_collections.ConfigDict) -> ds.InstructionWriter | None:
+    """The paraphraser of `downstream.asset_synonyms` + `object_manifest`, or None without them."""
+    s = config.downstream
+    if not s.asset_synonyms and not s.object_manifest:
+        return None
+    if not (s.asset_synonyms and s.object_manifest and s.arena_definitions):
+        raise ValueError("paraphrasing needs downstream.asset_synonyms, downstream.object_manifest and "
+                         "downstream.arena_definitions together (emma_datasets' constants/simbot files)")
+    words = ArenaWords.from_files(s.asset_synonyms, s.object_manifest)
+    return ds.InstructionWriter(ds.Paraphraser(ObjectNames.from_arena_definitions(s.arena_definitions), words))
+
+
+def warn_unparaphrased(split: dp.DownstreamSplit, writer: ds.InstructionWriter | None) -> None:
+    """Say so when augmented instances keep their stored text for want of the arena's word tables."""
+    count = sum(x.paraphrasable for x in split.instances)
+    if writer is None and count:
+        logger.warning("%d instructions are augmentations the original rewords in training; without "
+                       "downstream.asset_synonyms and downstream.object_manifest they keep their stored text", count)
+
+
+def format_settings(config: ml_collections.ConfigDict, writer: ds.InstructionWriter | None = None) -> dp.FormatSettings:
     s = config.downstream
     return dp.FormatSettings(
         max_text_tokens=s.max_text_tokens,
@@ -110,6 +131,7 @@ def format_settings(config: ml_collections.ConfigDict) -> dp.FormatSettings:
         negative_proba=s.negative_proba,
         missing_inventory_proba=tuple(s.missing_inventory_proba),
         temporal_masks=s.temporal_masks,
+        writer=writer,
     )
 
 
@@ -127,7 +149,9 @@ def downstream_datasets(
     train_split, valid_split = _split(config, "train"), _split(config, "valid")
     train_items, valid_items = _items(config, train_split), _items(config, valid_split)
     tokenizer = _tokenizer(config, model_config, workdir, lambda: train_split)
-    settings = format_settings(config)
+    writer = instruction_writer(config)
+    warn_unparaphrased(train_split, writer)
+    settings = format_settings(config, writer)  # the writer acts on the training stream only (it needs a random stream)
     weights = dp.sampling_weights(train_items, s.weight_temperature) if s.weighted_sampling else None
     train = dp.DownstreamBatches(
         train_split, train_items, tokenizer, settings, _buckets(config, batch_size),

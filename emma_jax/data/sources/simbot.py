@@ -43,6 +43,10 @@ MISSION_TYPES = (
     "Freeze_and_Deliver", "Heat_and_Deliver", "Insert_in_Device", "Pickup_and_Deliver",
     "Pour_into_Container", "Repair_and_Deliver", "Scan_Object", "Toggle",
 )  # fmt: skip
+# Action types the original's paraphrasers reword (emma_datasets `ParaphrasableActions`).
+PARAPHRASABLE_ACTIONS = frozenset(
+    {"goto", "toggle", "open", "close", "pickup", "place", "search", "pour", "fill", "clean", "scan", "break"}
+)
 QUESTION_LOCATION = "where is"
 QUESTION_DISAMBIGUATION = "which+instruction_noun"
 
@@ -115,6 +119,18 @@ class SimBotInstance:
     synthetic: bool = False
     ambiguous: bool = False
     vision_augmentation: bool = False
+    cdf_augmentation: bool = False
+    cdf_highlevel_key: str | None = None  # the CDF mission's high-level key (a CDF instance's only text source)
+
+    @property
+    def paraphrasable(self) -> bool:
+        """The original's `paraphrasable`: a CDF instance, or a synthetic one-action instruction
+        of a paraphrasable type that is not a room navigation."""
+        if self.cdf_augmentation:
+            return True
+        (first, *rest) = self.actions
+        return (not rest and self.synthetic and first.type.lower() in PARAPHRASABLE_ACTIONS
+                and not (first.object is not None and "id" not in first.object))
 
     @property
     def necessary_question_answers(self) -> tuple[ClarificationQA, ...]:
@@ -133,7 +149,15 @@ def mission_type(mission_id: str) -> str | None:
 
 
 def feature_paths(instance: SimBotInstance, features_dir: Path) -> list[Path]:
-    """The original's feature file of each action: `{mission_id}_action{id}.pt`."""
+    """The original's feature file of each action: `{mission_id}_action{id}.pt`; augmentation
+    instances name theirs by image (`{stem of the first colour image}.pt`: vision augmentations
+    for their one action, CDF augmentations for each action)."""
+    if instance.vision_augmentation or instance.cdf_augmentation:
+        for action in instance.actions:
+            if not action.color_images:
+                raise InvalidSimBotInstanceError(f"instance {instance.instance_id}: action {action.id} has no colour "
+                                                 "image to name its feature file by")
+        return [Path(features_dir) / f"{Path(a.color_images[0]).stem}.pt" for a in instance.actions]
     return [Path(features_dir) / f"{instance.mission_id}_action{a.id}.pt" for a in instance.actions]
 
 
@@ -289,6 +313,8 @@ def parse_instance(raw: Mapping[str, Any], instance_id: str) -> SimBotInstance:
         synthetic=bool(raw.get("synthetic", False)),
         ambiguous=bool(raw.get("ambiguous", False)),
         vision_augmentation=bool(raw.get("vision_augmentation", False)),
+        cdf_augmentation=bool(raw.get("cdf_augmentation", False)),
+        cdf_highlevel_key=raw.get("cdf_highlevel_key"),
     )
 
 

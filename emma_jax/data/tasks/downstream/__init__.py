@@ -12,7 +12,8 @@ of the example in order (AE: one frame per action, the action's target frame), a
 
 The package: `prompts` (the original's prompts and source texts), `common` (the example type,
 frames -> arrays, negatives, the encoded tail), one module per task (`routing`, `action`,
-`grounding`), `synthetic` (generated rows in the original's schema) and `settings` (a run's
+`grounding`), the instruction augmentations (`paraphrase` for synthetic instructions,
+`high_level` for CDF keys, `instructions` choosing per task), `synthetic` (generated rows in the original's schema) and `settings` (a run's
 defaults, the weighted sampler). Import the names from here.
 """
 
@@ -38,6 +39,9 @@ from emma_jax.data.tasks.downstream.common import (
     visual_arrays,
 )
 from emma_jax.data.tasks.downstream.grounding import format_visual_grounding, grounding_object
+from emma_jax.data.tasks.downstream.high_level import HighLevelInstructions, decode_key
+from emma_jax.data.tasks.downstream.instructions import InstructionWriter
+from emma_jax.data.tasks.downstream.paraphrase import ObjectAttributes, Paraphraser
 from emma_jax.data.tasks.downstream.prompts import (
     ACTION_PROMPT,
     ACTION_PROMPTS,
@@ -72,9 +76,13 @@ __all__ = [
     "GROUNDING_PROMPT",
     "GROUNDING_PROMPTS",
     "GROUNDING_TASK",
+    "HighLevelInstructions",
+    "InstructionWriter",
     "IOU_THRESHOLD",
     "MAX_TEXT_TOKENS",
     "ONE_MATCH",
+    "ObjectAttributes",
+    "Paraphraser",
     "ROUTING_PROMPT",
     "ROUTING_TASK",
     "Tokenizer",
@@ -85,6 +93,7 @@ __all__ = [
     "action_target_text",
     "choose_clarification",
     "clarification_text",
+    "decode_key",
     "downstream_settings",
     "draw_prompt",
     "example_weights",

@@ -31,6 +31,7 @@ from emma_jax.data.tasks.downstream.common import (
     shuffled_frames,
     visual_arrays,
 )
+from emma_jax.data.tasks.downstream.instructions import InstructionWriter
 from emma_jax.data.tasks.downstream.prompts import (
     ACTION_PROMPTS,
     MAX_TEXT_TOKENS,
@@ -96,6 +97,7 @@ def format_action_execution(
     *,
     rng: np.random.Generator | None = None,
     shuffle_objects: bool = False,
+    writer: InstructionWriter | None = None,
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
     max_target_tokens: int | None = None,
@@ -105,7 +107,8 @@ def format_action_execution(
     `action_frames[i]` are the frames (colour images) of action i. With `shuffle_objects` the
     regions of every frame are permuted before numbering, and the target names the region's new
     visual token. `rng` also picks among several necessary clarifications and draws the prompt
-    (ACTION_PROMPTS; the first without it).
+    (ACTION_PROMPTS; the first without it). With `writer` an augmented instance first gets a new
+    instruction and held object (`InstructionWriter.for_action_execution`).
     """
     iid = instance.instance_id
     if len(action_frames) != len(instance.actions):
@@ -116,6 +119,8 @@ def format_action_execution(
         select_frame(fs, a.frame_index, instance_id=iid, action=a) for a, fs in zip(instance.actions, action_frames)
     ]
     frames = shuffled_frames(frames, rng, shuffle_objects)
+    if writer is not None and rng is not None:
+        instance = writer.for_action_execution(instance, rng)
     last = instance.actions[-1]
     clarification = choose_clarification(instance, rng)
     prompt = draw_prompt(ACTION_PROMPTS, rng)  # the last draw: the example's other draws stay as they were

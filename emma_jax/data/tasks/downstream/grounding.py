@@ -27,6 +27,7 @@ from emma_jax.data.tasks.downstream.common import (
     select_frame,
     shuffled_frames,
 )
+from emma_jax.data.tasks.downstream.instructions import InstructionWriter
 from emma_jax.data.tasks.downstream.prompts import GROUNDING_PROMPTS, MAX_TEXT_TOKENS, draw_prompt, grounding_source_text, inventory_name
 
 
@@ -71,6 +72,7 @@ def format_visual_grounding(
     shuffle_objects: bool = False,
     negative_pool: Sequence[Frame] = (),
     negative_proba: float = 0.5,
+    writer: InstructionWriter | None = None,
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
     max_target_tokens: int | None = None,
@@ -80,7 +82,8 @@ def format_visual_grounding(
     Target: `<frame_token_1> <vis_token_n> <stop>.` or `no {object} <stop>.`. With probability
     `negative_proba` (needs `rng`) a positive becomes a negative: the frame is swapped for one
     of `negative_pool` that has no region of the object's class. `rng` draws the prompt
-    (GROUNDING_PROMPTS; the first without it).
+    (GROUNDING_PROMPTS; the first without it). With `writer` (needs `rng`) an augmented Search
+    gets a new instruction and held object (`InstructionWriter.for_search`).
     """
     iid = instance.instance_id
     action = instance.actions[-1]
@@ -93,6 +96,9 @@ def format_visual_grounding(
             frame, box = negative, None
     (frame,) = shuffled_frames([frame], rng, shuffle_objects)
     region = match_region(box, frame) if box is not None else None
+    if writer is not None and rng is not None and action.type == "Search":
+        instance = writer.for_search(instance, object_id, rng, negative=region is None)
+        action = instance.actions[-1]
     if region is None:
         target = f"no {name} {vocabulary.STOP_TOKEN}."
     else:

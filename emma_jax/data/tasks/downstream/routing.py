@@ -24,6 +24,7 @@ from emma_jax.data.tasks.downstream.common import (
     shuffled_frames,
 )
 from emma_jax.data.tasks.downstream.grounding import grounding_object
+from emma_jax.data.tasks.downstream.instructions import InstructionWriter
 from emma_jax.data.tasks.downstream.prompts import (
     ACT,
     EMPTY_INVENTORY,
@@ -45,12 +46,16 @@ INVENTORY_ACTIONS = frozenset({"Break", "Clean", "Fill", "Place", "Pour"})
 QUESTION_ROUTES = {QUESTION_LOCATION: ACT + NO_MATCH, QUESTION_DISAMBIGUATION: ACT + TOO_MANY_MATCHES}
 
 
-def holds_for_inventory_action(instance: SimBotInstance) -> bool:
-    """A synthetic, unambiguous one-action instruction (the original's `paraphrasable` ones) whose
-    action needs the object the agent holds."""
+def can_miss_inventory(instance: SimBotInstance, *, negative: bool) -> bool:
+    """May the example become `<missing_inventory>`? A synthetic, unambiguous one-action
+    instruction whose action needs the object the agent holds, or a CDF instance holding one in
+    a positive example (the original's rules)."""
     (first, *rest) = instance.actions
-    return (instance.synthetic and not instance.ambiguous and not rest and first.type in INVENTORY_ACTIONS
-            and first.inventory_object_id is not None)
+    if first.inventory_object_id is None:
+        return False
+    if instance.cdf_augmentation:
+        return not negative
+    return instance.synthetic and not instance.ambiguous and not rest and first.type in INVENTORY_ACTIONS
 
 
 def routing_target(instance: SimBotInstance, names: ObjectNames) -> str:
@@ -90,6 +95,7 @@ def format_contextual_routing(
     negative_pool: Sequence[Frame] = (),
     negative_proba: float = 0.5,
     missing_inventory_proba: tuple[float, float] = (0.0, 0.0),
+    writer: InstructionWriter | None = None,
     temporal: bool = False,
     max_text_tokens: int = MAX_TEXT_TOKENS,
     max_target_tokens: int | None = None,
@@ -104,6 +110,8 @@ def format_contextual_routing(
     `missing_inventory_proba[0]` after a positive and `[1]` after a negative,
     `<act><missing_inventory> {held object}` with `Inventory: empty.` in the source. The target
     is cut at `max_target_tokens` (default `max_text_tokens`, the original's one tokenizer limit).
+    With `writer` (needs `rng`) augmented instances get a new instruction and held object first
+    (`InstructionWriter`).
     """
     iid = instance.instance_id
     first = instance.actions[0]
@@ -114,9 +122,16 @@ def format_contextual_routing(
         negative = negative_for(first.object_id, names, negative_pool, rng)
         if negative is not None:
             frame, target = negative, _with_object(ACT + NO_MATCH, names.readable(first.object_id))
+    negative = NO_MATCH in target
+    if writer is not None and rng is not None:
+        if first.type == "Search":
+            instance = writer.for_search(instance, grounding_object(first, None, instance_id=iid)[0], rng, negative=negative)
+        else:
+            instance = writer.for_routing(instance, rng, negative=negative)
+        first = instance.actions[0]
     inventory = inventory_name(first, names)
-    if target.startswith((ACT + ONE_MATCH, ACT + NO_MATCH)) and holds_for_inventory_action(instance):
-        if draw(rng, missing_inventory_proba[NO_MATCH in target]):
+    if target.startswith((ACT + ONE_MATCH, ACT + NO_MATCH)) and can_miss_inventory(instance, negative=negative):
+        if draw(rng, missing_inventory_proba[negative]):
             target, inventory = f"{ACT}{MISSING_INVENTORY} {inventory}", EMPTY_INVENTORY
     (frame,) = shuffled_frames([frame], rng, shuffle_objects)
     target = target.lower()

@@ -28,6 +28,9 @@ def downstream_settings(**overrides) -> dict:
 
     tasks: which formatters feed the run; *_db: SimBot instruction databases; features_dir:
     the `{mission_id}_action{id}.pt` files; arena_definitions: the object-name tables;
+    asset_synonyms, object_manifest: the arena's synonyms and object manifest (emma_datasets'
+    asset_synonyms_emnlp.json and ObjectManifest.json), which turn on the original's paraphrases
+    and CDF instructions in training;
     weight_temperature: the weighted sampler's T (reference §5: groups are AE last-action
     types and CR intents); max_frames: AE sees the frames of the last max_frames actions;
     init_checkpoint: pretrained or converted parameters, the vocabulary
@@ -39,6 +42,8 @@ def downstream_settings(**overrides) -> dict:
         valid_db="",
         features_dir="",
         arena_definitions="",
+        asset_synonyms="",
+        object_manifest="",
         init_checkpoint="",
         max_frames=15,
         bucket_frames=(1, 2, 4, 8),  # batch shapes by frame count (max_frames is always one)
