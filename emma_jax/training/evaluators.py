@@ -23,14 +23,14 @@ import ml_collections
 import numpy as np
 
 from emma_jax import files
-from emma_jax.data.batch import TASK_NAMES, EvalBatches
+from emma_jax.data.batch import EvalBatches
 from emma_jax.data.pipeline import Batch
 from emma_jax.data.tasks import downstream as ds
 from emma_jax.data.tokenizer import Tokenizer
 from emma_jax.evaluation import decoding, evaluate
 from emma_jax.evaluation import downstream as dtc
 from emma_jax.model import Emma
-from emma_jax.training import parallel
+from emma_jax.training import parallel, report
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES, validation_examples
 from emma_jax.training.losses import LossTerms
 from emma_jax.training.pretraining_data import run_tokenizer
@@ -54,11 +54,6 @@ class Evaluator(Protocol):
     name: str
 
     def __call__(self, step: int, params: Any) -> Outcome: ...
-
-
-def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[str, float]:
-    """{prefix/task: mean loss} for the tasks present."""
-    return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
 
 
 def loss_line(scalars: dict[str, float]) -> str:
@@ -103,7 +98,7 @@ class ValidationLoss:
         if total is None:
             return Outcome({})
         scalars = {"val/loss": float(total.loss_sum / max(total.normaliser, 1.0))}
-        scalars.update(task_losses("val/loss", total.task_loss_sum, total.task_count))
+        scalars.update(report.task_losses("val/loss", total.task_loss_sum, total.task_count))
         return Outcome(scalars)
 
 

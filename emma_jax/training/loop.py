@@ -132,21 +132,10 @@ def train(
         for s, m in zip(steps, fetched):
             losses[s] = float(m["loss"])
             writer.write(s, {"train/loss": losses[s]})
-        last = fetched[-1]
         steps_per_s = clock.steps_per_s(step)
         eta_s = None if steps_per_s is None else (t.num_steps - step) / steps_per_s
-        scalars = {
-            "train/learning_rate": float(last["learning_rate"]),
-            "train/grad_norm": float(last["grad_norm"]),
-            "train/param_norm": float(_param_norm(host_state(setup, state).params)),
-            "train/target_tokens_per_step": float(np.mean([m["tokens"] for m in fetched])),
-        }
-        if steps_per_s is not None:
-            scalars.update({"train/steps_per_s": steps_per_s, "train/examples_per_s": steps_per_s * t.batch_size,
-                            "train/eta_s": eta_s})
-        task_sum = sum(np.asarray(m["task_loss_sum"]) for m in fetched)
-        task_count = sum(np.asarray(m["task_count"]) for m in fetched)
-        scalars.update(evaluators.task_losses("train/loss", task_sum, task_count))
+        scalars = report.log_step_scalars(fetched, param_norm=float(_param_norm(host_state(setup, state).params)),
+                                          steps_per_s=steps_per_s, eta_s=eta_s, batch_size=t.batch_size)  # fmt: skip
         writer.write(step, scalars)
         logger.info("%s", report.progress_line(step, t.num_steps, losses[step], scalars["train/learning_rate"],
                                                steps_per_s, clock.elapsed_s(), eta_s))

@@ -13,9 +13,12 @@ import dataclasses
 import io
 import math
 import time
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
 
 from emma_jax import files
+from emma_jax.data.batch import TASK_NAMES
 
 Record = dict[str, Any]
 PLOT_FILE = "loss.png"
@@ -30,6 +33,29 @@ def duration(seconds: float) -> str:
     if seconds < 3600:
         return f"{seconds // 60}m{seconds % 60:02d}s"
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+
+
+def task_losses(prefix: str, loss_sum: np.ndarray, count: np.ndarray) -> dict[str, float]:
+    """{prefix/task: mean loss} for the tasks present."""
+    return {f"{prefix}/{TASK_NAMES[i]}": float(loss_sum[i] / count[i]) for i in range(len(TASK_NAMES)) if count[i] > 0}
+
+
+def log_step_scalars(metrics: Sequence[Mapping[str, Any]], *, param_norm: float, steps_per_s: float | None,
+                     eta_s: float | None, batch_size: int) -> dict[str, float]:  # fmt: skip
+    """The scalars of a log step from the step metrics fetched since the previous one: the last
+    step's rates and norms, the interval's mean target tokens and per-task losses."""
+    last = metrics[-1]
+    scalars = {
+        "train/learning_rate": float(last["learning_rate"]),
+        "train/grad_norm": float(last["grad_norm"]),
+        "train/param_norm": param_norm,
+        "train/target_tokens_per_step": float(np.mean([m["tokens"] for m in metrics])),
+    }
+    if steps_per_s is not None:
+        scalars.update({"train/steps_per_s": steps_per_s, "train/examples_per_s": steps_per_s * batch_size, "train/eta_s": eta_s})
+    task_sum = sum(np.asarray(m["task_loss_sum"]) for m in metrics)
+    task_count = sum(np.asarray(m["task_count"]) for m in metrics)
+    return {**scalars, **task_losses("train/loss", task_sum, task_count)}
 
 
 def progress_line(step: int, num_steps: int, loss: float, learning_rate: float, steps_per_s: float | None,
