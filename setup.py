@@ -22,6 +22,7 @@ INSTALL_REQUIRES = [
     "tensorboardX>=2.6",  # TensorBoard event files without TensorFlow.
     "pycocoevalcap>=1.2",  # the standard captioning BLEU-4 and CIDEr scorers.
     "matplotlib>=3.8",  # the loss plot every run writes (loss.png).
+    "flatbuffers>=24",  # jax.export's serialization: traced decoding programs kept beside the compilation cache.
 ]
 
 EXTRAS_REQUIRE = {

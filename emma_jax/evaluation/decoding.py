@@ -34,6 +34,7 @@ import numpy as np
 from flax.linen import meta
 
 from emma_jax import vocabulary
+from emma_jax.evaluation import programs
 from emma_jax.model import Emma
 from emma_jax.model.params import with_kernel_layout
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
@@ -578,8 +579,7 @@ def prepare(model: Emma, params: Mapping[str, Any]) -> tuple[Emma, Any]:
     return model, _matrices_in_compute_dtype(params, model.runtime.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "config", "prefix_length", "search"))
-def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, constraint, *, config, prefix_length, search):
+def _generate_program(model, params, inputs, prefix, cross_mask, forbidden, allowed, constraint, *, config, prefix_length, search):
     params = _matrices_in_compute_dtype(params, model.runtime.dtype)
     encoder_states = _encode(model, params, inputs)
     encoder_mask = inputs["attention_mask"]
@@ -593,6 +593,12 @@ def _generate(model, params, inputs, prefix, cross_mask, forbidden, allowed, con
         return _greedy(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process)
     batch_axis = 1 if model.runtime.scan_layers else 0
     return _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefix, process, batch_axis, constraint)
+
+
+_generate = jax.jit(_generate_program, static_argnames=("model", "config", "prefix_length", "search"))
+_PROGRAMS = programs.ProgramStore()  # traced programs kept beside the compilation cache
+jax.export.register_namedtuple_serialization(DecodeOutput, serialized_name="emma_jax.DecodeOutput")
+jax.export.register_namedtuple_serialization(DisjunctiveConstraint, serialized_name="emma_jax.DisjunctiveConstraint")
 
 
 # --- the host-side entry point ----------------------------------------------------------
@@ -692,16 +698,10 @@ def generate(
         raise ValueError("a 3-D attention_mask needs a decoder_encoder_attention_mask (B, T, S)")
     if cross_mask is not None:
         cross_mask = _cross_mask_rows(np.asarray(cross_mask), config.max_length)
-    return _generate(
-        model,
-        params,
-        inputs,
-        prefix,
-        cross_mask,
-        _forbidden_mask(forbidden_token_ids, vocab_size),
-        _allowed_mask(allowed_tokens, batch_size, vocab_size),
-        constraint,
-        config=config,
-        prefix_length=int(prefix.shape[1]),
-        search=search,
-    )
+    dynamic = (params, inputs, prefix, cross_mask, _forbidden_mask(forbidden_token_ids, vocab_size),
+               _allowed_mask(allowed_tokens, batch_size, vocab_size), constraint)  # fmt: skip
+    static = dict(config=config, prefix_length=int(prefix.shape[1]), search=search)
+    if programs.store_directory() is None:
+        return _generate(model, *dynamic, **static)
+    settings = repr((model.config, model.runtime, model.vocab_pad_multiple, static))
+    return _PROGRAMS.call("generate", settings, jax.jit(functools.partial(_generate_program, model, **static)), dynamic)
