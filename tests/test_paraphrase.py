@@ -207,6 +207,8 @@ def test_bad_keys_are_named():
         writer("action--pickup_target-object--Apple-1", rng)  # pickup needs where it is picked from
     with pytest.raises(simbot.InvalidSimBotInstanceError, match="has no action"):
         high_level.decode_key("target-object--Apple-1")
+    with pytest.raises(simbot.InvalidSimBotInstanceError, match="instance x: a CDF augmentation needs its cdf_highlevel_key, got ''"):
+        instance(cdf_key="")
 
 
 # --- which instances each task rewrites ----------------------------------------------------
@@ -270,6 +272,10 @@ def test_routing_rewords_synthetic_instructions_and_draws_the_held_object():
     assert "the stored text" in validation.source_text  # no random stream: no rewrite
     human = instance(synthetic=False)
     assert "the stored text" in routing(human, rng, negative_proba=0.0).source_text
+    ambiguous = simbot.SimBotInstance(**{**inst.__dict__, "ambiguous": True})
+    drawn = [routing(ambiguous, rng, negative_proba=0.0) for _ in range(40)]
+    assert all("the stored text" in e.source_text and e.group == "<act><too_many_matches>" for e in drawn)
+    assert len({re.search(r"inventory: ([\w ]+)\.", e.source_text).group(1) for e in drawn}) >= 3  # held objects drawn
 
 
 def test_cdf_instances_take_their_instruction_from_the_key():

@@ -302,6 +302,9 @@ def parse_instance(raw: Mapping[str, Any], instance_id: str) -> SimBotInstance:
             f"instance {instance_id}: instruction covers actions {instruction['actions']} "
             f"but the row holds {[a.id for a in actions]}"
         )
+    cdf_key = raw.get("cdf_highlevel_key")
+    if raw.get("cdf_augmentation") and not (isinstance(cdf_key, str) and cdf_key):
+        raise InvalidSimBotInstanceError(f"instance {instance_id}: a CDF augmentation needs its cdf_highlevel_key, got {cdf_key!r}")
     return SimBotInstance(
         instance_id=instance_id,
         mission_id=mission_id,
@@ -314,7 +317,7 @@ def parse_instance(raw: Mapping[str, Any], instance_id: str) -> SimBotInstance:
         ambiguous=bool(raw.get("ambiguous", False)),
         vision_augmentation=bool(raw.get("vision_augmentation", False)),
         cdf_augmentation=bool(raw.get("cdf_augmentation", False)),
-        cdf_highlevel_key=raw.get("cdf_highlevel_key"),
+        cdf_highlevel_key=cdf_key,
     )
 
 

@@ -5,7 +5,8 @@ Human instructions keep their text. For the others (the original's `paraphrasabl
 - CDF instances: an instruction written from the mission's high-level key (every task).
 - AE: a vision-augmentation instance's one action reworded, with a freshly drawn held object.
 - CR: a synthetic unambiguous instruction reworded, with a freshly drawn held object; for a
-  `<no_match>` example the object's location is left out (the object is not in the frame).
+  `<no_match>` example the object's location is left out (the object is not in the frame). An
+  ambiguous one keeps its text and draws a held object.
 - CR and VG on Search: the chosen Search object reworded as a search, location left out for a
   negative, the held object drawn as for a search.
 
@@ -60,13 +61,13 @@ class InstructionWriter:
         return HighLevelInstructions(self.paraphraser)
 
     def _cdf(self, instance: SimBotInstance, rng: np.random.Generator) -> SimBotInstance:
-        if not instance.cdf_highlevel_key:
-            raise ValueError(f"instance {instance.instance_id}: a CDF augmentation without a cdf_highlevel_key")
         return dataclasses.replace(instance, instruction=self.high_level(instance.cdf_highlevel_key, rng))
 
     def _reworded(self, instance: SimBotInstance, index: int, rng: np.random.Generator, *, include_location: bool) -> SimBotInstance:
-        """Action `index` reworded, the agent holding a freshly drawn object."""
+        """Action `index` reworded, the agent holding a freshly drawn object (no object: unchanged)."""
         action = instance.actions[index]
+        if action.object_id is None:
+            return instance
         names = self.paraphraser.names
         held = self.paraphraser.sample_held_object(action.type, rng)
         attributes = _attributes(action.object.get("attributes"), names.label(action.object_id), include_location=include_location)
@@ -88,8 +89,10 @@ class InstructionWriter:
             return instance
         if instance.cdf_augmentation:
             return self._cdf(instance, rng)
-        if instance.ambiguous or instance.actions[0].object_id is None:
-            return instance
+        first = instance.actions[0]
+        if instance.ambiguous:  # `<too_many_matches>`: the stored text, a freshly drawn held object
+            held = self.paraphraser.sample_held_object(first.type, rng)
+            return _with_action(instance, 0, dataclasses.replace(first, inventory_object_id=held), instance.instruction)
         return self._reworded(instance, 0, rng, include_location=not negative)
 
     def for_search(self, instance: SimBotInstance, object_id: str, rng: np.random.Generator, *, negative: bool) -> SimBotInstance:

@@ -119,9 +119,9 @@ def format_contextual_routing(
     frame_index = 0 if NO_MATCH in target else first.frame_index
     frame = select_frame(frames, frame_index, instance_id=iid, action=first)
     if target.startswith(ACT + ONE_MATCH) and first.is_object_interaction and draw(rng, negative_proba):
-        negative = negative_for(first.object_id, names, negative_pool, rng)
-        if negative is not None:
-            frame, target = negative, _with_object(ACT + NO_MATCH, names.readable(first.object_id))
+        negative_frame = negative_for(first.object_id, names, negative_pool, rng)
+        if negative_frame is not None:
+            frame, target = negative_frame, _with_object(ACT + NO_MATCH, names.readable(first.object_id))
     negative = NO_MATCH in target
     if writer is not None and rng is not None:
         if first.type == "Search":
