@@ -7,14 +7,16 @@ processes that build random weights, prepare the policy (`agent.Policy.prepared`
 `agent.act` (Action Execution, the original API's beam search: 5 beams, up to 80 new tokens) and a
 whole `agent.step` (routing, then acting or grounding) on one generated frame. "cold" runs with an
 empty persistent compilation cache (`emma_jax.compilation_cache`, what `compilation_cache_dir`
-in a config switches on), "warm" with the cache the cold run filled, "none" with no cache; each
-mode `--rounds` times, interleaved, medians printed. The `act` and `step` seconds include
+in a config switches on), "warm" with the cache the cold run filled, "warm-jit" the same but
+tracing its programs again (`EMMA_JAX_KEEP_PROGRAMS=0`: no kept programs, emma_jax.evaluation.programs),
+"none" with no cache; each mode `--rounds` times, interleaved, medians printed. The `act` and `step` seconds include
 compiling (cold, none) or reading compiled programs back (warm): what a user waits for.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -59,10 +61,13 @@ def one_start(preset: str, cache_dir: str | None) -> dict[str, float]:
     return {"import_and_load_s": loaded - started, "first_act_s": acted - loaded, "first_step_s": stepped - acted}
 
 
-def _run_one(preset: str, cache_dir: str | None) -> dict[str, float]:
+def _run_one(preset: str, cache_dir: str | None, keep_programs: bool = True) -> dict[str, float]:
     spec = json.dumps({"preset": preset, "cache_dir": cache_dir})
     cmd = [sys.executable, __file__, f"--tokenizer={_TOKENIZER.value}", f"--one={spec}"]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    from emma_jax.evaluation import programs  # here: a child's timed start includes importing jax
+
+    env = {**os.environ, programs.SWITCH: "1" if keep_programs else "0"}
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -72,17 +77,18 @@ def main(argv) -> None:
         spec = json.loads(_ONE.value)
         print(json.dumps(one_start(spec["preset"], spec["cache_dir"])))
         return
-    print(f"{'preset':<11} {'cache':<5} {'load s':>7} {'first act s':>12} {'first step s':>13}  (medians of {_ROUNDS.value})")
+    print(f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13}  (medians of {_ROUNDS.value})")
     for preset in _PRESETS.value:
-        runs: dict[str, list[dict[str, float]]] = {"none": [], "cold": [], "warm": []}
+        runs: dict[str, list[dict[str, float]]] = {"none": [], "cold": [], "warm-jit": [], "warm": []}
         for _ in range(_ROUNDS.value):
             with tempfile.TemporaryDirectory(prefix="emma_jax_cache_") as cache:
                 runs["none"].append(_run_one(preset, None))
                 runs["cold"].append(_run_one(preset, cache))
+                runs["warm-jit"].append(_run_one(preset, cache, keep_programs=False))
                 runs["warm"].append(_run_one(preset, cache))
         for mode, results in runs.items():
             median = {k: statistics.median(r[k] for r in results) for k in results[0]}
-            print(f"{preset:<11} {mode:<5} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f} {median['first_step_s']:13.2f}")
+            print(f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f} {median['first_step_s']:13.2f}")
             print("  " + json.dumps({"preset": preset, "cache": mode, **median, "rounds": results}))
 
 

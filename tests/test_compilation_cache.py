@@ -70,7 +70,8 @@ def decode_in_a_fresh_process(directory: str, **env) -> tuple[dict, str]:
 def test_decoding_programs_are_kept_and_read_back_with_the_same_outputs(tmp_path):
     """With the cache on, the first process exports its traced decoding programs (greedy; beam with
     a constraint) and a second reads them back instead of tracing; both decode what plain
-    `jax.jit` decodes. A damaged entry is traced again, not fatal; several devices keep none."""
+    `jax.jit` decodes. A damaged entry is traced again, not fatal; several devices, or
+    EMMA_JAX_KEEP_PROGRAMS=0, keep none."""
     directory = tmp_path / "cache"
     plain, _ = decode_in_a_fresh_process("")
     first, _ = decode_in_a_fresh_process(str(directory))
@@ -85,3 +86,5 @@ def test_decoding_programs_are_kept_and_read_back_with_the_same_outputs(tmp_path
     assert f"{kept[0]}: cannot read the kept program" in stderr
     several, _ = decode_in_a_fresh_process(str(tmp_path / "other"), XLA_FLAGS="--xla_force_host_platform_device_count=2")
     assert several["sources"] == [] and several["tokens"] == plain["tokens"]
+    switched_off, _ = decode_in_a_fresh_process(str(directory), EMMA_JAX_KEEP_PROGRAMS="0")
+    assert switched_off["sources"] == [] and switched_off["tokens"] == plain["tokens"]

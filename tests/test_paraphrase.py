@@ -7,6 +7,7 @@ own outputs (tests/data/high_level_keys.json, tests/make_high_level_reference.py
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -272,7 +273,7 @@ def test_routing_rewords_synthetic_instructions_and_draws_the_held_object():
     assert "the stored text" in validation.source_text  # no random stream: no rewrite
     human = instance(synthetic=False)
     assert "the stored text" in routing(human, rng, negative_proba=0.0).source_text
-    ambiguous = simbot.SimBotInstance(**{**inst.__dict__, "ambiguous": True})
+    ambiguous = dataclasses.replace(inst, ambiguous=True)
     drawn = [routing(ambiguous, rng, negative_proba=0.0) for _ in range(40)]
     assert all("the stored text" in e.source_text and e.group == "<act><too_many_matches>" for e in drawn)
     assert len({re.search(r"inventory: ([\w ]+)\.", e.source_text).group(1) for e in drawn}) >= 3  # held objects drawn

@@ -5,8 +5,9 @@ the compilation cache (emma_jax.compilation_cache) is consulted. With that cache
 program (one per model, settings and argument shapes) is also exported (`jax.export`) into
 `<cache>/exported/`; later processes deserialize it instead of tracing, and its executable comes
 from the compilation cache. The program is the one `jax.jit` would build, so its outputs are the
-same. Single-device processes only (an exported program here targets one device); elsewhere, and
-with the cache off, calls go to `jax.jit` as before.
+same. Single-device processes only (an exported program here targets one device); elsewhere,
+with the cache off, or with `EMMA_JAX_KEEP_PROGRAMS=0` in the environment, calls go to
+`jax.jit` as before.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ from emma_jax import files
 
 logger = logging.getLogger(__name__)
 SUBDIRECTORY = "exported"
+SWITCH = "EMMA_JAX_KEEP_PROGRAMS"  # "0": trace in every process even with the cache on
 
 
 def store_directory() -> Path | None:
     """`<compilation cache>/exported`, or None when programs are not kept (no local cache, several devices)."""
     cache = jax.config.jax_compilation_cache_dir
-    if not cache or files.is_url(cache) or jax.device_count() != 1:
+    if not cache or files.is_url(cache) or os.environ.get(SWITCH) == "0" or jax.device_count() != 1:
         return None
     return Path(cache) / SUBDIRECTORY
 
