@@ -7,9 +7,10 @@ processes that build random weights, prepare the policy (`agent.Policy.prepared`
 `agent.act` (Action Execution, the original API's beam search: 5 beams, up to 80 new tokens) and a
 whole `agent.step` (routing, then acting or grounding) on one generated frame. "cold" runs with an
 empty persistent compilation cache (`emma_jax.compilation_cache`, what `compilation_cache_dir`
-in a config switches on), "warm" with the cache the cold run filled, "warm-jit" the same but
-tracing its programs again (`EMMA_JAX_KEEP_PROGRAMS=0`: no kept programs, emma_jax.evaluation.programs),
-"none" with no cache; each mode `--rounds` times, interleaved, medians printed. The `act` and `step` seconds include
+in a config switches on), "warm" with the cache the cold run filled; "cold-jit" and "warm-jit"
+the same in a cache of their own without kept traced programs (`EMMA_JAX_KEEP_PROGRAMS=0`,
+emma_jax.evaluation.programs: each process traces again); "none" with no cache. Each mode
+`--rounds` times, interleaved, medians printed. The `act` and `step` seconds include
 compiling (cold, none) or reading compiled programs back (warm): what a user waits for.
 """
 
@@ -79,13 +80,13 @@ def main(argv) -> None:
         return
     print(f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13}  (medians of {_ROUNDS.value})")
     for preset in _PRESETS.value:
-        runs: dict[str, list[dict[str, float]]] = {"none": [], "cold": [], "warm-jit": [], "warm": []}
+        runs: dict[str, list[dict[str, float]]] = {"none": [], "cold-jit": [], "warm-jit": [], "cold": [], "warm": []}
         for _ in range(_ROUNDS.value):
-            with tempfile.TemporaryDirectory(prefix="emma_jax_cache_") as cache:
-                runs["none"].append(_run_one(preset, None))
-                runs["cold"].append(_run_one(preset, cache))
-                runs["warm-jit"].append(_run_one(preset, cache, keep_programs=False))
-                runs["warm"].append(_run_one(preset, cache))
+            runs["none"].append(_run_one(preset, None))
+            for suffix, keep in (("-jit", False), ("", True)):
+                with tempfile.TemporaryDirectory(prefix="emma_jax_cache_") as cache:
+                    runs[f"cold{suffix}"].append(_run_one(preset, cache, keep))
+                    runs[f"warm{suffix}"].append(_run_one(preset, cache, keep))
         for mode, results in runs.items():
             median = {k: statistics.median(r[k] for r in results) for k in results[0]}
             print(f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f} {median['first_step_s']:13.2f}")
