@@ -701,7 +701,9 @@ def generate(
     dynamic = (params, inputs, prefix, cross_mask, _forbidden_mask(forbidden_token_ids, vocab_size),
                _allowed_mask(allowed_tokens, batch_size, vocab_size), constraint)  # fmt: skip
     static = dict(config=config, prefix_length=int(prefix.shape[1]), search=search)
-    if programs.store_directory() is None:
+    directory = programs.store_directory()
+    if directory is None:
         return _generate(model, *dynamic, **static)
     settings = repr((model.config, model.runtime, model.vocab_pad_multiple, static))
-    return _PROGRAMS.call("generate", settings, jax.jit(functools.partial(_generate_program, model, **static)), dynamic)
+    program = jax.jit(functools.partial(_generate_program, model, **static))  # traced only when not kept yet
+    return _PROGRAMS.call(directory, "generate", settings, program, dynamic)

@@ -28,7 +28,8 @@ SWITCH = "EMMA_JAX_KEEP_PROGRAMS"  # "0": trace in every process even with the c
 
 
 def store_directory() -> Path | None:
-    """`<compilation cache>/exported`, or None when programs are not kept (no local cache, several devices)."""
+    """`<compilation cache>/exported`, or None when programs are not kept (no local cache, the
+    switch off, several devices)."""
     cache = jax.config.jax_compilation_cache_dir
     if not cache or files.is_url(cache) or os.environ.get(SWITCH) == "0" or jax.device_count() != 1:
         return None
@@ -46,16 +47,15 @@ def program_key(name: str, static: str, args: tuple) -> str:
 
 
 class ProgramStore:
-    """Calls `jitted(*args)` through a kept program when the store directory is on."""
+    """Runs programs kept in a store directory, exporting them there on first use."""
 
     def __init__(self) -> None:
         self._programs: dict[str, Callable] = {}
         self.sources: dict[str, str] = {}  # key -> "exported" (traced here) or "loaded" (read back)
 
-    def call(self, name: str, static: str, jitted: Callable, args: tuple) -> Any:
-        directory = store_directory()
-        if directory is None:
-            return jitted(*args)
+    def call(self, directory: Path, name: str, static: str, jitted: Callable, args: tuple) -> Any:
+        """`jitted(*args)`, through the program kept under `directory` (exported from `jitted`
+        when absent); `static` names the settings `jitted` closes over."""
         key = program_key(name, static, args)
         program = self._programs.get(key)
         if program is None:
