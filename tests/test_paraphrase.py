@@ -195,6 +195,9 @@ def test_high_level_instructions_fill_every_slot_from_the_key():
                  for _ in range(50)]  # fmt: skip
     assert any(re.search(r"\b(fix|repair|restore)\b", t) for t in repair) and not any("banana" in t for t in repair)
     assert all("carrot" in t for t in converted) and any("banana" in t for t in converted)
+    without_beans = {k: tuple(v) for k, v in SYNONYMS.items() if k != "CoffeeBeans_01"}
+    sparse = high_level.HighLevelInstructions(pp.Paraphraser(NAMES, arena.ArenaWords(without_beans, PICKABLE)))
+    assert "apple" in sparse("action--break_target-object--Apple-1", rng)  # a fixed slot's asset missing: other keys still work
 
 
 def test_bad_keys_are_named():

@@ -172,7 +172,8 @@ class HighLevelInstructions:
             field.replace("-", "_"): self.paraphraser.synonyms(value) if field in OBJECT_FIELDS else (value,)
             for field, value in fields.items() if isinstance(value, str) and field != "action"
         }  # fmt: skip
-        options.update({slot: self.paraphraser.synonyms(asset) for slot, asset in FIXED_SLOTS.items()})
+        known = self.paraphraser.words.synonyms
+        options.update({slot: known[asset] for slot, asset in FIXED_SLOTS.items() if asset in known})
         if isinstance(fields.get("interaction-object"), str):
             options["machine"] = options["interaction_object"]
         return options
