@@ -20,8 +20,9 @@ which `generate` casts to the compute dtype once per call.
 `roofline_tokens_per_s` (batch 1, greedy) bounds any implementation on this machine: every
 step must read the decoder weights it uses (all decoder parameters but the cross-attention
 key/value projections, which run once, plus the tied output embedding), and the bound is one
-step per median time of a jitted matrix-vector product over that many float32 bytes. bfloat16
-weights are half those bytes.
+step per median time of a jitted matrix-vector product over that many float32 bytes.
+`roofline_bfloat16_tokens_per_s` is the same pass over half the bytes, what bfloat16 weights
+occupy. Each batch-1 greedy case adds `of_roofline`, its loop's tokens/s over its dtype's bound.
 """
 
 from __future__ import annotations
@@ -148,8 +149,10 @@ def main(argv):
     for name in FLAGS.models:
         params = jax.device_put(random_params(Emma(get_preset(name))))
         weight_bytes = step_weight_bytes(params)
+        bounds = {"float32": roofline_tokens_per_s(weight_bytes), "bfloat16": roofline_tokens_per_s(weight_bytes // 2)}
         roofline = {"model": name, "step_weight_mb": round(weight_bytes / 1e6, 1),
-                    "roofline_tokens_per_s": round(roofline_tokens_per_s(weight_bytes), 1)}  # fmt: skip
+                    "roofline_tokens_per_s": round(bounds["float32"], 1),
+                    "roofline_bfloat16_tokens_per_s": round(bounds["bfloat16"], 1)}  # fmt: skip
         print(json.dumps(roofline), flush=True)
         results.append(roofline)
         for dtype in FLAGS.dtypes:
@@ -159,6 +162,8 @@ def main(argv):
                 batch_size, beams = (int(v) for v in case.split("x"))
                 result = {"model": name, "dtype": dtype, "prepared": not FLAGS.plain,
                           **time_case(model, dtype_params, batch_size, beams)}  # fmt: skip
+                if case == "1x1" and dtype in bounds:
+                    result["of_roofline"] = round(result["loop_tokens_per_s"] / bounds[dtype], 3)
                 result["load_average_1m"] = round(os.getloadavg()[0], 2)
                 print(json.dumps(result), flush=True)
                 results.append(result)

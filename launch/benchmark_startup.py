@@ -5,7 +5,9 @@
 For each preset (its `-combined` vocabulary: one policy routes and acts) it starts fresh
 processes that build random weights, prepare the policy (`agent.Policy.prepared`), then time
 `agent.act` (Action Execution, the original API's beam search: 5 beams, up to 80 new tokens) and a
-whole `agent.step` (routing, then acting or grounding) on one generated frame. "cold" runs with an
+whole `agent.step` (routing, then acting or grounding) on one generated frame, then the same act
+again: "start-up" is the first act less that second one, the wait that is not decoding (random
+weights decode all 80 tokens, where a trained policy stops at its `</s>`). "cold" runs with an
 empty persistent compilation cache (`emma_jax.compilation_cache`, what `compilation_cache_dir`
 in a config switches on), "warm" with the cache the cold run filled; "cold-jit" and "warm-jit"
 the same in a cache of their own without kept traced programs (`EMMA_JAX_KEEP_PROGRAMS=0`,
@@ -55,11 +57,16 @@ def one_start(preset: str, cache_dir: str | None) -> dict[str, float]:
     tokenizer = load_tokenizer(_TOKENIZER.value, "combined")
     frames = [ds.synthetic_simbot_frame([0, 1, 2], np.random.default_rng(0))]
     loaded = time.perf_counter()
-    agent.act(policy, frames, "pick up the red bowl", ds.EMPTY_INVENTORY, None, (), tokenizer, agent.AgentConfig())
+    def act() -> None:
+        agent.act(policy, frames, "pick up the red bowl", ds.EMPTY_INVENTORY, None, (), tokenizer, agent.AgentConfig())
+
+    act()
     acted = time.perf_counter()
     agent.step(frames=frames, instruction="go to the fridge", router=policy, actor=policy, tokenizer=tokenizer)
     stepped = time.perf_counter()
-    return {"import_and_load_s": loaded - started, "first_act_s": acted - loaded, "first_step_s": stepped - acted}
+    act()
+    return {"import_and_load_s": loaded - started, "first_act_s": acted - loaded, "first_step_s": stepped - acted,
+            "second_act_s": time.perf_counter() - stepped}
 
 
 def _run_one(preset: str, cache_dir: str | None, keep_programs: bool = True) -> dict[str, float]:
@@ -78,7 +85,8 @@ def main(argv) -> None:
         spec = json.loads(_ONE.value)
         print(json.dumps(one_start(spec["preset"], spec["cache_dir"])))
         return
-    print(f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13}  (medians of {_ROUNDS.value})")
+    print(f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13} {'second act s':>13}"
+          f" {'start-up s':>11}  (medians of {_ROUNDS.value})")
     for preset in _PRESETS.value:
         runs: dict[str, list[dict[str, float]]] = {"none": [], "cold-jit": [], "warm-jit": [], "cold": [], "warm": []}
         for _ in range(_ROUNDS.value):
@@ -89,7 +97,9 @@ def main(argv) -> None:
                     runs[f"warm{suffix}"].append(_run_one(preset, cache, keep))
         for mode, results in runs.items():
             median = {k: statistics.median(r[k] for r in results) for k in results[0]}
-            print(f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f} {median['first_step_s']:13.2f}")
+            start_up = median["first_act_s"] - median["second_act_s"]
+            print(f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f}"
+                  f" {median['first_step_s']:13.2f} {median['second_act_s']:13.2f} {start_up:11.2f}")
             print("  " + json.dumps({"preset": preset, "cache": mode, **median, "rounds": results}))
 
 
