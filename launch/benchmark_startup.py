@@ -57,6 +57,7 @@ def one_start(preset: str, cache_dir: str | None) -> dict[str, float]:
     tokenizer = load_tokenizer(_TOKENIZER.value, "combined")
     frames = [ds.synthetic_simbot_frame([0, 1, 2], np.random.default_rng(0))]
     loaded = time.perf_counter()
+
     def act() -> None:
         agent.act(policy, frames, "pick up the red bowl", ds.EMPTY_INVENTORY, None, (), tokenizer, agent.AgentConfig())
 
