@@ -66,8 +66,12 @@ def one_start(preset: str, cache_dir: str | None) -> dict[str, float]:
     agent.step(frames=frames, instruction="go to the fridge", router=policy, actor=policy, tokenizer=tokenizer)
     stepped = time.perf_counter()
     act()
-    return {"import_and_load_s": loaded - started, "first_act_s": acted - loaded, "first_step_s": stepped - acted,
-            "second_act_s": time.perf_counter() - stepped}
+    return {
+        "import_and_load_s": loaded - started,
+        "first_act_s": acted - loaded,
+        "first_step_s": stepped - acted,
+        "second_act_s": time.perf_counter() - stepped,
+    }
 
 
 def _run_one(preset: str, cache_dir: str | None, keep_programs: bool = True) -> dict[str, float]:
@@ -86,8 +90,10 @@ def main(argv) -> None:
         spec = json.loads(_ONE.value)
         print(json.dumps(one_start(spec["preset"], spec["cache_dir"])))
         return
-    print(f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13} {'second act s':>13}"
-          f" {'start-up s':>11}  (medians of {_ROUNDS.value})")
+    print(
+        f"{'preset':<11} {'cache':<8} {'load s':>7} {'first act s':>12} {'first step s':>13} {'second act s':>13}"
+        f" {'start-up s':>11}  (medians of {_ROUNDS.value})"
+    )
     for preset in _PRESETS.value:
         runs: dict[str, list[dict[str, float]]] = {"none": [], "cold-jit": [], "warm-jit": [], "cold": [], "warm": []}
         for _ in range(_ROUNDS.value):
@@ -99,8 +105,10 @@ def main(argv) -> None:
         for mode, results in runs.items():
             median = {k: statistics.median(r[k] for r in results) for k in results[0]}
             start_up = median["first_act_s"] - median["second_act_s"]
-            print(f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f}"
-                  f" {median['first_step_s']:13.2f} {median['second_act_s']:13.2f} {start_up:11.2f}")
+            print(
+                f"{preset:<11} {mode:<8} {median['import_and_load_s']:7.2f} {median['first_act_s']:12.2f}"
+                f" {median['first_step_s']:13.2f} {median['second_act_s']:13.2f} {start_up:11.2f}"
+            )
             print("  " + json.dumps({"preset": preset, "cache": mode, **median, "rounds": results}))
 
 
