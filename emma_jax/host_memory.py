@@ -1,4 +1,4 @@
-"""Transparent huge pages for the host buffers XLA:CPU allocates on every call.
+"""Host memory: huge pages for XLA:CPU's per-call buffers, and compiler memory handed back.
 
 XLA:CPU allocates each call's temporary buffer (282 MB for an emma-small train step, 1.3 GB for
 emma-base) with `posix_memalign` from a worker thread. glibc serves a block that large with a
@@ -10,16 +10,26 @@ docs/benchmarks.md.
 
 A tunable is read when the process starts, so the launchers re-execute themselves once with it.
 Setting `GLIBC_TUNABLES` to anything that names `glibc.malloc.hugetlb` (`=0` too) opts out.
+
+Compiling a train step leaves hundreds of MB that XLA has freed on glibc's heaps (0.3 GB for
+emma-small, 0.4 GB for emma-base, measured); glibc keeps them mapped, and the step's own buffers
+come on top of them, so the process's peak is compiler garbage plus the step. With
+`return_memory_after_compiles`, glibc's `malloc_trim` hands the free pages back to the kernel
+after each long compile, before the program first runs.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import os
 import platform
 import sys
 
 HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
 _TUNABLES = "GLIBC_TUNABLES"
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # jax.monitoring, after each XLA compile
+_trim_listener_registered = False
 
 
 def _is_glibc_linux() -> bool:
@@ -45,3 +55,28 @@ def restart_with_huge_pages() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+
+
+def malloc_trim() -> None:
+    """Hand glibc's free heap pages (every arena's) back to the kernel."""
+    ctypes.CDLL(None).malloc_trim(0)
+
+
+def _trim_after_compile(event: str, duration_s: float, *, min_compile_s: float, **metadata) -> None:
+    if event == BACKEND_COMPILE_EVENT and duration_s >= min_compile_s:
+        malloc_trim()
+
+
+def return_memory_after_compiles(min_compile_s: float = 0.5) -> None:
+    """From now on, trim glibc's heaps after every XLA compile of at least `min_compile_s`.
+
+    Short compiles (eager ops, small helpers) leave little behind and are skipped. Idempotent; a
+    no-op off glibc Linux.
+    """
+    global _trim_listener_registered
+    if _trim_listener_registered or not _is_glibc_linux():
+        return
+    import jax
+
+    jax.monitoring.register_event_duration_secs_listener(functools.partial(_trim_after_compile, min_compile_s=min_compile_s))
+    _trim_listener_registered = True

@@ -42,6 +42,9 @@ _FRAMES = flags.DEFINE_list("frames", ["2"], "Frames per example (1 scene + 36 o
 _REMAT = flags.DEFINE_list("remat", ["false"], "Recompute layer activations in the backward pass (true/false).")
 _IMPLS = flags.DEFINE_list("attention_impls", ["auto"], "Encoder attention: dense, banded, auto.")
 _SCAN = flags.DEFINE_bool("scan_layers", False, "Scan over layers.")
+_RETURN_MEMORY = flags.DEFINE_bool(
+    "return_compile_memory", True, "Hand compiler memory back after each long compile (host_memory), as the launchers do."
+)
 _ONE = flags.DEFINE_string("one", None, "Internal: run one Setting (JSON) and print the result as JSON.")
 
 OBJECTS_PER_FRAME, TEXT, TARGET = 36, 40, 20
@@ -216,6 +219,8 @@ def _row(r: dict) -> str:
 def main(argv) -> None:
     del argv
     if _ONE.value:
+        if _RETURN_MEMORY.value:
+            host_memory.return_memory_after_compiles()
         result = run_one(Setting(**json.loads(_ONE.value)), steps=_STEPS.value, warmup=_WARMUP.value)
         print("RESULT " + json.dumps(result))
         return
@@ -226,7 +231,7 @@ def main(argv) -> None:
     )
     for setting in settings():
         args = [sys.executable, __file__, "--one=" + json.dumps(dataclasses.asdict(setting)), f"--steps={_STEPS.value}",
-                f"--warmup={_WARMUP.value}"]
+                f"--warmup={_WARMUP.value}", f"--return_compile_memory={_RETURN_MEMORY.value}"]
         out = subprocess.run(args, capture_output=True, text=True)
         lines = [line for line in out.stdout.splitlines() if line.startswith("RESULT ")]
         if out.returncode or not lines:

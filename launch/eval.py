@@ -51,6 +51,7 @@ def checkpoint_paths(path: str):
 def main(argv) -> None:
     del argv
     cli.quiet_libraries()
+    host_memory.return_memory_after_compiles()
     from emma_jax import vocabulary
     from emma_jax.compilation_cache import use_compilation_cache
     from emma_jax.data.tokenizer import load_tokenizer

@@ -57,6 +57,7 @@ def main(argv) -> None:
     elif _DISTRIBUTED.value:
         jax.distributed.initialize()
     cli.quiet_libraries()
+    host_memory.return_memory_after_compiles()
     if jax.process_index() > 0:
         logging.getLogger("emma_jax").setLevel(logging.WARNING)
 

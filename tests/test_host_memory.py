@@ -77,3 +77,53 @@ def test_huge_pages_cut_the_page_faults_of_repeated_xla_calls(tmp_path):
     huge = int(_run_script(tmp_path, body, host_memory.huge_pages_env(env)).stdout)
     assert default > 30_000, default  # the temporary is faulted in 4 KiB at a time
     assert huge < default / 10, (huge, default)
+
+
+TRIM_COUNTER = """
+    import sys
+    import jax, jax.numpy as jnp
+    from emma_jax import host_memory
+    trims, compiles = [], []
+    host_memory.malloc_trim = lambda: trims.append(1)
+    for _ in range(2):  # registering twice still trims once per compile
+        host_memory.return_memory_after_compiles(min_compile_s=float(sys.argv[2]))
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, duration, **_: compiles.append(1) if event == host_memory.BACKEND_COMPILE_EVENT else None)
+    jax.jit(lambda x: jnp.tanh(x) * 3 + 1)(jnp.ones(5)).block_until_ready()
+    print(len(trims), len(compiles))
+"""
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="malloc_trim is glibc's")
+@pytest.mark.parametrize("min_compile_s, trims_every_compile", [(0.0, True), (1e9, False)])
+def test_heaps_are_trimmed_after_each_compile_that_is_long_enough(tmp_path, min_compile_s, trims_every_compile):
+    script = tmp_path / "trims.py"
+    script.write_text(textwrap.dedent(TRIM_COUNTER))
+    out = subprocess.run([sys.executable, str(script), "--", str(min_compile_s)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    trims, compiles = map(int, out.stdout.split())
+    assert compiles >= 1  # the event name is still JAX's: a rename would leave the listener deaf
+    assert trims == (compiles if trims_every_compile else 0)
+
+
+FREED_HEAP = """
+    from emma_jax import host_memory
+    def rss_mb():
+        return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1]) // 1024
+    chunks = [bytes(4000) for _ in range(60_000)]  # 240 MB of heap blocks, below glibc's mmap threshold
+    keep = bytes(4000)  # allocated last: the freed blocks below it cannot be trimmed off the heap's top
+    del chunks
+    before = rss_mb()
+    host_memory.malloc_trim()
+    print(before, rss_mb())
+"""
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="malloc_trim is glibc's")
+def test_malloc_trim_hands_freed_heap_pages_back(tmp_path):
+    script = tmp_path / "freed.py"
+    script.write_text(textwrap.dedent(FREED_HEAP))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    before, after = map(int, out.stdout.split())
+    assert before - after > 150, (before, after)
