@@ -7,6 +7,8 @@ with Python lists, so they share no code with `emma_jax.evaluation.decoding`.
 
 import dataclasses
 import json
+import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -325,6 +327,32 @@ def test_one_compilation_per_shape(tiny):
     other = synthetic_batch(SHAPE, seed=11, scene_features_dim=8, object_features_dim=8)
     decoding.generate(model, params, other, cfg, forbidden_token_ids=[7, 8])
     assert decoding._generate._cache_size() == before
+
+
+def _while_bodies(hlo: str) -> list[str]:
+    """The text of every while loop body computation in a compiled module's HLO."""
+    names = set(re.findall(r"while\(.*?body=%?([\w.\-]+)", hlo))
+    computations = re.split(r"\n(?=\S)", hlo)
+    return [c for c in computations if c.split(" ", 1)[0].lstrip("%") in names]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_greedy_loop_does_not_copy_the_self_attention_cache(tiny, dtype):
+    """Each step writes its keys/values into the carried cache in place: no cache-sized copy in
+    the loop body. (Read through a (B, H, …) view, or converted from bfloat16 for the attention
+    dots, each cache was written by two fusions and copied two to four times a step.)"""
+    model, params, batch = tiny
+    model, params = decoding.prepare(Emma(CONFIG, Runtime(dtype)), params)
+    inputs = {k: batch[k][:1] for k in ENCODER_INPUT_FIELDS}  # batch 1, the agent's
+    cache_elements = CONFIG.decoder_attention_heads * LENGTH * (CONFIG.d_model // CONFIG.decoder_attention_heads)
+    vocab = CONFIG.vocab_size
+    args = (params, inputs, start_prefix(1), None, np.zeros(vocab, bool), np.zeros((1, 0, vocab), bool), None)
+    cfg = decoding.DecodingConfig(max_length=LENGTH)
+    hlo = decoding._generate.lower(model, *args, config=cfg, prefix_length=1, search="greedy").compile().as_text()
+    bodies = _while_bodies(hlo)
+    assert bodies
+    copied = [math.prod(map(int, dims.split(","))) for body in bodies for dims in re.findall(r"= \w+\[([\d,]+)\]\S* copy\(", body)]
+    assert cache_elements not in copied, f"the loop body copies {copied.count(cache_elements)} cache-sized buffers"
 
 
 def test_beam_one_equals_greedy(tiny):

@@ -215,23 +215,30 @@ def _decode_step(model: Emma, params, cache, tokens, encoder_states, encoder_mas
     return logits[:, -1, :], updated["cache"]
 
 
+def _per_example(leaf: jax.Array, batch_axis: int, examples: int, fn: Callable[[jax.Array], jax.Array]) -> jax.Array:
+    """`fn` on a cache leaf whose (example·head) axis `batch_axis` is viewed as (examples, heads)."""
+    shape = leaf.shape
+    split = fn(leaf.reshape(shape[:batch_axis] + (examples, -1) + shape[batch_axis + 1 :]))
+    return split.reshape(shape[:batch_axis] + (-1,) + shape[batch_axis + 1 :])
+
+
 def _reorder_self_cache(cache, rows: jax.Array, batch_axis: int):
     """Gather the self-attention K/V of beams `rows`; cross-attention K/V are equal across a row's beams."""
 
     def take(path, leaf):
         if getattr(path[-1], "key", None) in _SELF_CACHE_LEAVES:
-            return jnp.take(leaf, rows, axis=batch_axis)
+            return _per_example(leaf, batch_axis, rows.shape[0], lambda x: jnp.take(x, rows, axis=batch_axis))
         return leaf
 
     return jax.tree_util.tree_map_with_path(take, cache)
 
 
-def _expand_cache(cache, beams: int, batch_axis: int):
-    """Every row's self- and cross-attention K/V repeated for its `beams` beams."""
+def _expand_cache(cache, examples: int, beams: int, batch_axis: int):
+    """Every example's self- and cross-attention K/V repeated for its `beams` beams."""
 
     def repeat(path, leaf):
         if getattr(path[-1], "key", None) in _BATCHED_CACHE_LEAVES:
-            return jnp.repeat(leaf, beams, axis=batch_axis)
+            return _per_example(leaf, batch_axis, examples, lambda x: jnp.repeat(x, beams, axis=batch_axis))
         return leaf
 
     return jax.tree_util.tree_map_with_path(repeat, cache)
@@ -498,7 +505,7 @@ def _beam(model, params, config, encoder_states, encoder_mask, cross_mask, prefi
     expand = lambda x: None if x is None else jnp.repeat(x, beams, axis=0)
     # The prefix step is the same for every beam of a row: run it once per row, then copy.
     logits, cache = _decode_step(model, params, None, prefix, encoder_states, encoder_mask, cross_mask, config.max_length)
-    logits, cache = expand(logits), _expand_cache(cache, beams, batch_axis)
+    logits, cache = expand(logits), _expand_cache(cache, batch, beams, batch_axis)
     encoder_states, encoder_mask, cross_mask = expand(encoder_states), expand(encoder_mask), expand(cross_mask)
     tokens = jnp.full((batch, beams, config.max_length), config.pad_token_id, jnp.int32)
     tokens = tokens.at[:, :, :prefix_length].set(prefix[:, None, :])

@@ -90,15 +90,22 @@ def _swap_heads(x: jax.Array) -> jax.Array:
     return jnp.swapaxes(x, 1, 2)
 
 
-def heads_first_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
-    """softmax(q·k masked) · v with the softmax in float32, on heads-first arrays.
+def _attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
+    """softmax(q·k masked) · v with the softmax in float32, over any leading (batch) axes.
 
-    query (B, H, Q, dh), already scaled; key/value (B, H, K, dh); allowed broadcastable to
-    (B, Q, K). Returns (B, H, Q, dh).
+    query (..., Q, dh), already scaled; key/value (..., K, dh); allowed broadcastable to
+    (..., Q, K). Returns (..., Q, dh). The probabilities and the output are rounded to the
+    query's dtype (the compute dtype; a decoding cache may hold float32).
     """
-    scores = jnp.einsum("bhqd,bhkd->bhqk", query, key, preferred_element_type=jnp.float32)
-    probs = _masked_softmax(scores, allowed[:, None]).astype(value.dtype)
-    return jnp.einsum("bhqk,bhkd->bhqd", probs, value, preferred_element_type=jnp.float32).astype(value.dtype)
+    scores = jnp.einsum("...qd,...kd->...qk", query, key, preferred_element_type=jnp.float32)
+    probs = _masked_softmax(scores, allowed).astype(query.dtype)
+    return jnp.einsum("...qk,...kd->...qd", probs, value, preferred_element_type=jnp.float32).astype(query.dtype)
+
+
+def heads_first_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
+    """`_attention` on heads-first arrays: query (B, H, Q, dh), key/value (B, H, K, dh), allowed
+    broadcastable to (B, Q, K). Returns (B, H, Q, dh)."""
+    return _attention(query, key, value, allowed[:, None])
 
 
 def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
@@ -111,11 +118,18 @@ def dot_product_attention(query: jax.Array, key: jax.Array, value: jax.Array, al
 
 
 def cached_attention(query: jax.Array, key: jax.Array, value: jax.Array, allowed: jax.Array) -> jax.Array:
-    """`dot_product_attention` over a decoding cache laid out heads-first: key/value (B, H, K, dh).
+    """`dot_product_attention` over a decoding cache with batch and heads merged: key/value (B·H, K, dh).
 
-    The heads-first layout lets each step read the cache without transposing it.
+    Heads-first, each step reads the cache without transposing it; with the two axes merged the
+    attention dots take the cache as it is stored. Read through a (B, H, …) view instead, the
+    cache that a step has just written was written twice, by two fusions, and the decoding loop
+    copied each self-attention cache four times a step to give both their own buffer.
     """
-    return _swap_heads(heads_first_attention(_swap_heads(query), key, value, allowed))
+    batch, length, heads, head_dim = query.shape
+    merged = lambda x: x.reshape((batch * heads,) + x.shape[2:])  # noqa: E731
+    allowed = jnp.broadcast_to(allowed[:, None], (batch, heads) + allowed.shape[1:])
+    out = _attention(merged(_swap_heads(query)), key, value, merged(allowed))
+    return _swap_heads(out.reshape(batch, heads, length, head_dim))
 
 
 def longformer_attention(

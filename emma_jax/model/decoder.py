@@ -2,8 +2,9 @@
 
 With `decode=True` the decoder runs incrementally on a `cache` collection: each self-attention
 keeps a key/value cache of `max_decode_length` positions, each cross-attention caches the
-projected encoder states on its first call (both heads-first, (B, H, length, dh), with the
-batch axis first, or second under `scan_layers`), and the decoder keeps one `cache_index`.
+projected encoder states on its first call (both heads-first with batch and heads merged,
+(B·H, length, dh), that axis first, or second under `scan_layers`; float32 in every compute
+dtype), and the decoder keeps one `cache_index`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,11 @@ from emma_jax.configs import EmmaConfig
 from emma_jax.model.attention import cached_attention, dot_product_attention
 from emma_jax.model.layers import ExampleDropout, PositionTable, feed_forward, head_projection, layer_norm, output_projection
 from emma_jax.model.runtime import Runtime
+
+# The caches' dtype. XLA:CPU runs the one-query attention dots of a step in float32 whatever
+# their operands, so a bfloat16 cache was converted to float32 at every step; float32 values
+# hold the bfloat16 keys and values exactly, and the caches are small beside the weights.
+CACHE_DTYPE = jnp.float32
 
 
 class DecoderAttention(nn.Module):
@@ -46,23 +52,28 @@ class DecoderAttention(nn.Module):
         return output_projection(cfg.d_model, name="out_proj", **kw)(out)
 
     def _cached_cross_key_value(self, project, encoder_states):
-        """Encoder keys/values, projected on the first decoding call and cached (B, H, S, dh)."""
+        """Encoder keys/values, projected on the first decoding call and cached (B·H, S, dh)."""
         if not self.has_variable("cache", "cross_key"):
-            heads_first = lambda x: jnp.swapaxes(x, 1, 2)
-            self.put_variable("cache", "cross_key", heads_first(project("k_proj", encoder_states)))
-            self.put_variable("cache", "cross_value", heads_first(project("v_proj", encoder_states)))
+            self.put_variable("cache", "cross_key", _cache_layout(project("k_proj", encoder_states)))
+            self.put_variable("cache", "cross_value", _cache_layout(project("v_proj", encoder_states)))
         return self.get_variable("cache", "cross_key"), self.get_variable("cache", "cross_value")
 
     def _append_to_cache(self, key, value, cache_index):
-        """Write this call's keys/values at `cache_index` of the (B, H, max_len, dh) cache."""
+        """Write this call's keys/values at `cache_index` of the (B·H, max_len, dh) cache."""
         batch, _, heads, head_dim = key.shape
-        shape = (batch, heads, self.max_decode_length, head_dim)
-        cached_key = self.variable("cache", "cached_key", jnp.zeros, shape, key.dtype)
-        cached_value = self.variable("cache", "cached_value", jnp.zeros, shape, value.dtype)
-        start = (0, 0, cache_index, 0)
-        cached_key.value = jax.lax.dynamic_update_slice(cached_key.value, jnp.swapaxes(key, 1, 2), start)
-        cached_value.value = jax.lax.dynamic_update_slice(cached_value.value, jnp.swapaxes(value, 1, 2), start)
+        shape = (batch * heads, self.max_decode_length, head_dim)
+        cached_key = self.variable("cache", "cached_key", jnp.zeros, shape, CACHE_DTYPE)
+        cached_value = self.variable("cache", "cached_value", jnp.zeros, shape, CACHE_DTYPE)
+        start = (0, cache_index, 0)
+        cached_key.value = jax.lax.dynamic_update_slice(cached_key.value, _cache_layout(key), start)
+        cached_value.value = jax.lax.dynamic_update_slice(cached_value.value, _cache_layout(value), start)
         return cached_key.value, cached_value.value
+
+
+def _cache_layout(x: jax.Array) -> jax.Array:
+    """(B, L, H, dh) projections -> the cache's (B·H, L, dh) in CACHE_DTYPE."""
+    batch, length, heads, head_dim = x.shape
+    return jnp.swapaxes(x, 1, 2).reshape(batch * heads, length, head_dim).astype(CACHE_DTYPE)
 
 
 class DecoderLayer(nn.Module):
