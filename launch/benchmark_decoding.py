@@ -173,5 +173,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    host_memory.restart_with_huge_pages()
+    host_memory.restart_with_malloc_tunables()
     app.run(main)

@@ -106,5 +106,5 @@ def _specs(config):
 
 
 if __name__ == "__main__":
-    host_memory.restart_with_huge_pages()
+    host_memory.restart_with_malloc_tunables()
     cli.run(main)

@@ -1,4 +1,4 @@
-"""The launchers' restart with glibc's huge-pages tunable, and what it does to page faults."""
+"""The launchers' restart with glibc's heap tunables, and what they do to page faults and heaps."""
 
 from __future__ import annotations
 
@@ -16,17 +16,18 @@ GLIBC_LINUX = host_memory._is_glibc_linux()
 THP_FILE = pathlib.Path("/sys/kernel/mm/transparent_hugepage/enabled")
 
 
-def test_huge_pages_env_adds_the_tunable_once_and_keeps_the_others():
+def test_tunables_env_adds_each_tunable_once_and_keeps_the_others():
     if not GLIBC_LINUX:
-        assert host_memory.huge_pages_env({"A": "1"}) == {"A": "1"}
+        assert host_memory.malloc_tunables_env({"A": "1"}) == {"A": "1"}
         return
-    added = host_memory.huge_pages_env({"A": "1"})
-    assert added == {"A": "1", "GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
-    assert host_memory.huge_pages_env(added) == added
-    joined = host_memory.huge_pages_env({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"})
-    assert joined["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"
-    opted_out = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}
-    assert host_memory.huge_pages_env(opted_out) == opted_out
+    cores = len(os.sched_getaffinity(0))
+    added = host_memory.malloc_tunables_env({"A": "1"})
+    assert added == {"A": "1", "GLIBC_TUNABLES": f"glibc.malloc.hugetlb=1:glibc.malloc.arena_max={cores}"}
+    assert host_memory.malloc_tunables_env(added) == added
+    joined = host_memory.malloc_tunables_env({"GLIBC_TUNABLES": "glibc.malloc.tcache_count=0:glibc.malloc.arena_max=3"})
+    assert joined["GLIBC_TUNABLES"] == "glibc.malloc.tcache_count=0:glibc.malloc.arena_max=3:glibc.malloc.hugetlb=1"
+    opted_out = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0:glibc.malloc.arena_max=8"}
+    assert host_memory.malloc_tunables_env(opted_out) == opted_out
 
 
 def _run_script(tmp_path, body: str, env: dict[str, str]) -> subprocess.CompletedProcess:
@@ -41,17 +42,39 @@ def test_restart_reexecutes_once_with_the_same_arguments(tmp_path):
         import os, sys
         print("start", os.environ.get("GLIBC_TUNABLES"), sys.argv[1:], flush=True)
         from emma_jax import host_memory
-        host_memory.restart_with_huge_pages()
+        host_memory.restart_with_malloc_tunables()
         print("running", os.environ["GLIBC_TUNABLES"])
     """
     env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
     out = _run_script(tmp_path, body, env)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.splitlines() == [
-        "start None ['--flag=1']",
-        "start glibc.malloc.hugetlb=1 ['--flag=1']",
-        "running glibc.malloc.hugetlb=1",
-    ]
+    tunables = host_memory.malloc_tunables_env({})["GLIBC_TUNABLES"]
+    assert out.stdout.splitlines() == ["start None ['--flag=1']", f"start {tunables} ['--flag=1']", f"running {tunables}"]
+
+
+THREAD_HEAPS = """
+    import ctypes, threading
+    barrier = threading.Barrier(8)
+    def allocate():
+        blocks = [bytes(4000) for _ in range(100)]  # above pymalloc's limit: from the thread's glibc heap
+        barrier.wait()
+    threads = [threading.Thread(target=allocate) for _ in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    ctypes.CDLL(None).malloc_stats()  # one "Arena N:" block per heap, on stderr
+"""
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="the tunable is glibc's")
+def test_the_tunables_cap_the_heaps_at_one_per_usable_core(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    count = lambda environ: _run_script(tmp_path, THREAD_HEAPS, environ).stderr.count("Arena ")
+    cores = len(os.sched_getaffinity(0))
+    if cores < 8:
+        assert count(env) > cores  # eight threads: glibc's default gives them heaps of their own
+    assert count(host_memory.malloc_tunables_env(env)) == min(cores, 1 + 8)  # the main thread's heap and the eight threads'
 
 
 @pytest.mark.skipif(
@@ -74,7 +97,7 @@ def test_huge_pages_cut_the_page_faults_of_repeated_xla_calls(tmp_path):
     """
     env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
     default = int(_run_script(tmp_path, body, {**env, "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}).stdout)
-    huge = int(_run_script(tmp_path, body, host_memory.huge_pages_env(env)).stdout)
+    huge = int(_run_script(tmp_path, body, host_memory.malloc_tunables_env(env)).stdout)
     assert default > 30_000, default  # the temporary is faulted in 4 KiB at a time
     assert huge < default / 10, (huge, default)
 

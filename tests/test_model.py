@@ -162,45 +162,51 @@ def test_valid_inputs_pass_and_all_problems_are_listed(batch):
 
 @pytest.mark.parametrize("transposed", [False, True])
 @pytest.mark.parametrize("rows", [6, 1])
-def test_flat_matmul_accumulates_bfloat16_in_float32(rows, transposed):
-    """bf16 operands, a float32 dot (the form XLA:CPU runs on AMX), one rounding of the sum.
+def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed):
+    """bf16 operands, a float32 dot (the form XLA:CPU runs on AMX), the bias added, one rounding.
 
-    Summed in bf16, the 256 products of (1 + 2^-7)^2 would lose most of their fractions. One
-    row goes to the dot padded to four, so that XLA:CPU keeps the bf16 kernel.
+    Summed in bf16, the 256 products of (1 + 2^-7)^2 would lose most of their fractions; the sum,
+    260.016, plus a bias of 1 rounds to 262, where rounding first and adding the bias in bf16
+    gives 260 (a tie, to even). One row goes to the dot padded to four, so that XLA:CPU keeps
+    the bf16 kernel.
     """
-    from emma_jax.model.layers import flat_matmul
+    from emma_jax.model.layers import flat_affine
 
     x = jnp.full((rows, 256), 1.0 + 2.0**-7, jnp.bfloat16)
     kernel = jnp.full((4, 256) if transposed else (256, 4), 1.0 + 2.0**-7, jnp.bfloat16)
-    lowered = jax.jit(flat_matmul, static_argnames="transposed").lower(x, kernel, transposed=transposed).as_text()
+    bias = jnp.ones((4,), jnp.float32)
+    lowered = jax.jit(flat_affine, static_argnames="transposed").lower(x, kernel, bias, transposed=transposed).as_text()
     dot_rows = max(rows, 4)
     assert f"(tensor<{dot_rows}x256xbf16>, tensor<{'4x256' if transposed else '256x4'}xbf16>) -> tensor<{dot_rows}x4xf32>" in lowered
     matrix = kernel.T if transposed else kernel
-    exact = (x.astype(jnp.float32) @ matrix.astype(jnp.float32)).astype(jnp.bfloat16)
-    got = flat_matmul(x, kernel, transposed=transposed)
+    exact = (x.astype(jnp.float32) @ matrix.astype(jnp.float32) + bias).astype(jnp.bfloat16)
+    got = flat_affine(x, kernel, bias, transposed=transposed)
+    assert got.dtype == jnp.bfloat16
     np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(exact, np.float32))
 
 
 @pytest.mark.parametrize("transposed", [False, True])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
-def test_flat_matmul_gradients_are_the_plain_matmuls(dtype, transposed):
-    from emma_jax.model.layers import flat_matmul
+def test_flat_affine_gradients_are_the_plain_matmuls_and_a_float32_sum(dtype, transposed):
+    from emma_jax.model.layers import flat_affine
 
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(2, 5, 8)), dtype)
     kernel = jnp.asarray(rng.normal(size=(8, 3)), dtype)
+    bias = jnp.asarray(rng.normal(size=(3,)), jnp.float32)
     stored = kernel.T if transposed else kernel
     cotangent = jnp.asarray(rng.normal(size=(2, 5, 3)), dtype)
-    _, vjp = jax.vjp(lambda x, k: flat_matmul(x, k, transposed=transposed), x, stored)
-    grad_x, grad_kernel = vjp(cotangent)
+    _, vjp = jax.vjp(lambda x, k, b: flat_affine(x, k, b, transposed=transposed), x, stored, bias)
+    grad_x, grad_kernel, grad_bias = vjp(cotangent)
     f32 = lambda a: np.asarray(a, np.float32)
     want_x = f32(cotangent) @ f32(kernel).T
     want_kernel = f32(x).reshape(10, 8).T @ f32(cotangent).reshape(10, 3)
     grad_kernel = grad_kernel.T if transposed else grad_kernel
-    assert grad_x.dtype == dtype and grad_kernel.dtype == dtype
+    assert grad_x.dtype == dtype and grad_kernel.dtype == dtype and grad_bias.dtype == jnp.float32
     tol = 1e-6 if dtype == jnp.float32 else 2**-8  # bf16: one rounding of the float32 result
     np.testing.assert_allclose(f32(grad_x), want_x, rtol=tol, atol=tol)
     np.testing.assert_allclose(f32(grad_kernel), want_kernel, rtol=tol, atol=tol)
+    np.testing.assert_allclose(f32(grad_bias), f32(cotangent).sum(axis=(0, 1)), rtol=1e-6, atol=1e-6)  # summed in float32
 
 
 @pytest.mark.parametrize("scan_layers", [False, True])

@@ -105,7 +105,7 @@ class Emma(nn.Module):
     ) -> tuple[jax.Array, jax.Array | None]:
         """Encoder inputs -> (encoder states (B, S, D), per-layer states or None)."""
         example_ids = _default_example_ids(example_ids, scene_features.shape[0])
-        embed = self.word_embeddings
+        embed = self._token_embeddings
         project = self.image_position_projection
         scene = self.scene_embeddings(
             scene_features.astype(self.runtime.dtype),
@@ -155,7 +155,7 @@ class Emma(nn.Module):
             raise ValueError("a 3-D encoder attention_mask needs a decoder_encoder_attention_mask (B, T, S)")
         example_ids = _default_example_ids(example_ids, decoder_input_ids.shape[0])
         hidden, per_layer = self.decoder(
-            self._decoder_token_embeddings(decoder_input_ids, decode),
+            self._token_embeddings(decoder_input_ids, decode),
             encoder_hidden_states,
             cross_mask,
             decoder_attention_mask,
@@ -167,12 +167,17 @@ class Emma(nn.Module):
         )
         return self.lm_logits(hidden), per_layer
 
-    def _decoder_token_embeddings(self, ids: jax.Array, decode: bool) -> jax.Array:
-        """Rows of the word embeddings in the compute dtype; read bitwise when decoding incrementally."""
-        if not decode:
-            return self.word_embeddings(ids)
-        rows = read_rows_bitwise(self.word_embeddings.embedding, lambda table: jnp.take(table, ids, axis=0))
-        return rows.astype(self.runtime.dtype)
+    def _token_embeddings(self, ids: jax.Array, decode: bool = False) -> jax.Array:
+        """Rows of the word embeddings, gathered in the table's dtype, then cast to the compute dtype.
+
+        Casting after the gather keeps the backward's scatter-adds in the table's dtype, where XLA
+        merges the five lookups (four in the encoder, one in the decoder) into one scatter onto the
+        LM head's gradient. Cast first (as `nn.Embed` does), each lookup scatters into a zeroed
+        bfloat16 table of its own, five live at once. `decode` reads the rows bitwise.
+        """
+        table = self.word_embeddings.embedding
+        take = lambda t: jnp.take(t, ids, axis=0)
+        return (read_rows_bitwise(table, take) if decode else take(table)).astype(self.runtime.dtype)
 
     def lm_logits(self, hidden: jax.Array) -> jax.Array:
         """hidden · E^T + final_logits_bias in float32, vocabulary padding removed."""

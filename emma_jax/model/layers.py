@@ -47,42 +47,46 @@ def matmul_f32(x: jax.Array, w: jax.Array, *, transposed: bool = False) -> jax.A
     return jax.lax.dot_general(x, w, dims, preferred_element_type=jnp.float32)[:rows]
 
 
-def flat_matmul(x: jax.Array, kernel: jax.Array, *, transposed: bool = False) -> jax.Array:
-    """(…, K) x (K, N) — or x times the transpose of kernel (N, K) — as one 2-D matmul
-    accumulated in float32, output in x's dtype.
+def flat_affine(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, transposed: bool = False) -> jax.Array:
+    """(…, K) x (K, N) + bias (N) — or x times the transpose of kernel (N, K) — as one 2-D matmul
+    accumulated in float32, the bias added to the float32 sum, output in x's dtype.
 
     With the leading axes folded into one, the weight gradient is a plain (K, M) x (M, N) dot.
     Given the 3-D form, XLA:CPU instead transposed the output gradient inside the fusion that
     computes it (layer-norm and dropout backward), which ran at about 0.3 GB/s.
     """
-    out = _matmul(x.reshape(-1, x.shape[-1]), kernel, transposed)
+    out = _affine(x.reshape(-1, x.shape[-1]), kernel, bias, transposed)
     return out.reshape(x.shape[:-1] + out.shape[-1:])
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _matmul(x: jax.Array, kernel: jax.Array, transposed: bool) -> jax.Array:
-    """x @ kernel (or x @ kernel.T) with a float32 result cast back to x's dtype.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _affine(x: jax.Array, kernel: jax.Array, bias: jax.Array, transposed: bool) -> jax.Array:
+    """x @ kernel (or x @ kernel.T) + bias with a float32 result cast back to x's dtype.
 
     XLA:CPU runs a bf16 x bf16 -> f32 dot on AMX, about 5x its float32 rate, but converts a
     bf16-output dot to float32. The custom VJP keeps both gradient dots on operands of the
-    compute dtype; JAX's own rule would pair float32 cotangents with bf16 operands.
+    compute dtype; JAX's own rule would pair float32 cotangents with bf16 operands. The bias
+    gradient is summed in float32: JAX's rule for a bias added in bf16 sums the bf16 cotangent,
+    which XLA:CPU ran as a float32 conversion and a reduce-window outside its YNNPACK kernels
+    (41 ms of a 0.28 s emma-small bf16 train step).
     """
-    return matmul_f32(x, kernel, transposed=transposed).astype(x.dtype)
+    return (matmul_f32(x, kernel, transposed=transposed) + bias.astype(jnp.float32)).astype(x.dtype)
 
 
-def _matmul_fwd(x: jax.Array, kernel: jax.Array, transposed: bool):
-    return _matmul(x, kernel, transposed), (x, kernel)
+def _affine_fwd(x: jax.Array, kernel: jax.Array, bias: jax.Array, transposed: bool):
+    return _affine(x, kernel, bias, transposed), (x, kernel, bias)
 
 
-def _matmul_bwd(transposed: bool, residuals, grad: jax.Array):
-    x, kernel = residuals
+def _affine_bwd(transposed: bool, residuals, grad: jax.Array):
+    x, kernel, bias = residuals
     grad_x = matmul_f32(grad, kernel, transposed=not transposed).astype(x.dtype)
     left, right = (grad.T, x) if transposed else (x.T, grad)
     grad_kernel = jnp.dot(left, right, preferred_element_type=jnp.float32).astype(kernel.dtype)
-    return grad_x, grad_kernel
+    grad_bias = jnp.sum(grad, axis=0, dtype=jnp.float32).astype(bias.dtype)
+    return grad_x, grad_kernel, grad_bias
 
 
-_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+_affine.defvjp(_affine_fwd, _affine_bwd)
 
 
 class Projection(nn.Module):
@@ -90,7 +94,7 @@ class Projection(nn.Module):
 
     Kernel (*in, *features) with logical axes `kernel_axes` under the "in_out" layout, or
     (*features, *in) with the axes in that order under "out_in" (inference; see
-    `Runtime.kernel_layout`); bias (*features); computed as one 2-D `flat_matmul`. The torch Linear
+    `Runtime.kernel_layout`); bias (*features); computed as one 2-D `flat_affine`. The torch Linear
     layers (kernel = weight.T) and the attention projections are all this; see `dense`,
     `head_projection` and `output_projection`.
     """
@@ -112,10 +116,10 @@ class Projection(nn.Module):
             shape, axes = in_shape + self.features, in_axes + out_axes
         kernel = self.param("kernel", normal_init(self.std, axes), shape, self.runtime.param_dtype)
         bias = self.param("bias", zeros_init(out_axes), self.features, self.runtime.param_dtype)
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.runtime.dtype)
+        x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.runtime.dtype)
         matrix = kernel.reshape((bias.size, -1) if transposed else (-1, bias.size))
-        flat = flat_matmul(x.reshape(batch_shape + (-1,)), matrix, transposed=transposed)
-        return (flat + bias.reshape(-1)).reshape(batch_shape + self.features)
+        flat = flat_affine(x.reshape(batch_shape + (-1,)), matrix, bias.reshape(-1), transposed=transposed)
+        return flat.reshape(batch_shape + self.features)
 
 
 def dense(features: int, in_axis: str, out_axis: str, *, std: float, runtime: Runtime, name: str | None = None) -> Projection:
