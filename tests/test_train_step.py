@@ -1,10 +1,12 @@
 """The pure train step: it learns, every trainable parameter gets gradient, accumulation is exact."""
 
 import functools
+import re
 
 import jax
 import numpy as np
 import pytest
+from flax.linen import meta
 
 from emma_jax import vocabulary
 from emma_jax.configs import EMMA_TINY
@@ -99,3 +101,21 @@ def test_train_step_takes_a_batch_without_task_ids():
     _, without = step(state, {k: v for k, v in batch.items() if k != "task_id"})
     np.testing.assert_allclose(float(without["loss"]), float(with_tasks["loss"]), rtol=1e-6)
     assert float(without["examples"]) == batch["labels"].shape[0]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_backward_scatters_into_the_word_embeddings_once(dtype):
+    """The encoder's four lookups and the decoder's one reach the tied table in one scatter-add.
+
+    Rows cast to bf16 before the gather (as `nn.Embed` does) left one scatter per lookup, each
+    into a zeroed copy of the whole table, five live at once.
+    """
+    config = EMMA_TINY.replace(dropout=0.0)
+    model = Emma(config, Runtime(dtype))
+    batch = _batch(config)
+    params = meta.unbox(init_params(model, batch, jax.random.PRNGKey(0)))
+    rows, width = params["word_embeddings"]["embedding"].shape
+    grads = functools.partial(microbatch_grads, model, label_smoothing=0.0, grad_accum_steps=1)
+    hlo = jax.jit(grads).lower(params, batch, jax.random.PRNGKey(2), 0).compile().as_text()
+    table_scatters = re.findall(rf"%\S+ = f32\[{rows},{width}\]\S* scatter\(", hlo)  # fused or not
+    assert len(table_scatters) == 1, table_scatters
