@@ -38,6 +38,7 @@ setup(
     version="0.1.0",
     description="EMMA (Embodied MultiModal Agent) in JAX/Flax, with converters to the PyTorch original.",
     packages=find_packages(include=["emma_jax", "emma_jax.*"]),
+    package_data={"emma_jax.native": ["*.cc"]},  # compiled on first use (emma_jax/native/__init__.py)
     python_requires=">=3.10",
     install_requires=INSTALL_REQUIRES,
     extras_require=EXTRAS_REQUIRE,

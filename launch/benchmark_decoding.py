@@ -15,7 +15,9 @@ JSON line per case and, with --output, writes them all to a JSON file.
 Each compute dtype in `--dtypes` decodes with `decoding.prepare`'s pair, as evaluation and the
 agent do: kernels in the "out_in" layout and weight matrices in that dtype, made once from the
 same float32 parameters. `--plain` times the parameters as stored instead (float32, "in_out"),
-which `generate` casts to the compute dtype once per call.
+which `generate` casts to the compute dtype once per call. In bfloat16, a loop step of at most
+`native.MAX_ROWS` rows runs its projections in emma_jax.native's kernel where that is available
+(`native_kernel_available` in each line); `EMMA_JAX_NATIVE=0` times XLA's dots instead.
 
 `roofline_tokens_per_s` (batch 1, greedy) bounds any implementation on this machine: every
 step must read the decoder weights it uses (all decoder parameters but the cross-attention
@@ -38,7 +40,7 @@ import numpy as np
 from absl import app, flags
 from flax.linen import meta
 
-from emma_jax import host_memory, vocabulary
+from emma_jax import host_memory, native, vocabulary
 from emma_jax.configs import get_preset
 from emma_jax.evaluation import decoding
 from emma_jax.model import Emma, Runtime
@@ -164,6 +166,7 @@ def main(argv):
                           **time_case(model, dtype_params, batch_size, beams)}  # fmt: skip
                 if case == "1x1" and dtype in bounds:
                     result["of_roofline"] = round(result["loop_tokens_per_s"] / bounds[dtype], 3)
+                result["native_kernel_available"] = native.bf16_matvec_available()
                 result["load_average_1m"] = round(os.getloadavg()[0], 2)
                 print(json.dumps(result), flush=True)
                 results.append(result)

@@ -583,6 +583,57 @@ def test_golden_weights_prepared_decode_the_golden_tokens(golden_dir):
         np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=1e-5)
 
 
+def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, monkeypatch):
+    """`generate` traced afresh with the native bf16 kernel on or off."""
+    from emma_jax import native
+
+    with monkeypatch.context() as patch:
+        if not native_kernel:
+            patch.setattr(native, "bf16_matvec_available", lambda: False)
+        jax.clear_caches()
+        out = decoding.generate(model, params, batch, cfg)
+        jax.block_until_ready(out)
+    jax.clear_caches()
+    return out
+
+
+def native_kernel_or_skip():
+    from emma_jax import native
+
+    if not native.bf16_matvec_available():
+        pytest.skip("the native kernel is not available here (no compiler or no AVX512-BF16)")
+
+
+@pytest.mark.parametrize("num_beams, batch_size", [(1, 3), (5, 1)])
+def test_native_kernel_decodes_the_tokens_of_xla_in_bfloat16(tiny, num_beams, batch_size, monkeypatch):
+    """bf16 prepared decoding, the loop's projections in the native kernel (3 rows; 5 beams) or in
+    XLA's dots: the same tokens, and scores to bf16 rounding."""
+    native_kernel_or_skip()
+    model, params, batch = tiny
+    batch = {k: v[:batch_size] for k, v in batch.items()}
+    prepared_model, prepared = decoding.prepare(Emma(CONFIG, Runtime(jnp.bfloat16)), params)
+    cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH, num_beams=num_beams)
+    lowered = jax.jit(lambda p, b: decoding.generate(prepared_model, p, b, cfg).tokens).lower(prepared, batch).as_text()
+    assert "custom_call @emma_bf16_matvec" in lowered
+    got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, monkeypatch=monkeypatch)
+    want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, monkeypatch=monkeypatch)
+    np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
+    np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=2e-2)
+
+
+def test_golden_weights_native_kernel_decodes_as_xla_in_bfloat16(golden_dir, monkeypatch):
+    """On the original's weights in bf16, greedy and 2-beam tokens are the same with the native
+    kernel as with XLA's dots."""
+    native_kernel_or_skip()
+    config, params, batch = load_golden(golden_dir, "emma_small_public")
+    prepared_model, prepared = decoding.prepare(Emma(config, Runtime(jnp.bfloat16)), params)
+    for beams in (1, 2):
+        cfg = decoding.DecodingConfig(max_length=8, min_length=8, num_beams=beams)
+        got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, monkeypatch=monkeypatch)
+        want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, monkeypatch=monkeypatch)
+        np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
+
+
 @pytest.mark.parametrize("num_beams", [1, 3])
 def test_output_scores_are_each_tokens_log_prob_and_its_beam(tiny, logits_fn, num_beams):
     """With output_scores, every generated token's score is the log-prob the model gives it after

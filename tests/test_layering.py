@@ -1,6 +1,6 @@
 """Imports go down the package's layers only: a module may import its own package or a lower layer.
 
-ground (configs, vocabulary, model_inputs, files, errors, cli, host_memory, compilation_cache)
+ground (configs, vocabulary, model_inputs, files, errors, cli, host_memory, compilation_cache, native)
   < model, data (neither imports the other)
   < evaluation < training < convert < agent;  launch/ scripts sit above all of them.
 """
@@ -13,7 +13,7 @@ import pathlib
 import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "emma_jax"
-GROUND = ("configs", "vocabulary", "model_inputs", "files", "errors", "cli", "host_memory", "compilation_cache")
+GROUND = ("configs", "vocabulary", "model_inputs", "files", "errors", "cli", "host_memory", "compilation_cache", "native")
 LAYERS = {**{name: 0 for name in GROUND}, "model": 1, "data": 1, "evaluation": 2, "training": 3, "convert": 4, "agent": 5}
 
 

@@ -160,27 +160,46 @@ def test_valid_inputs_pass_and_all_problems_are_listed(batch):
     assert "visual_token_ids" in str(error.value) and "object_features" in str(error.value)
 
 
+@pytest.fixture
+def fresh_traces():
+    """JAX's trace caches emptied before and after: the kernel choice is made when tracing."""
+    jax.clear_caches()
+    yield
+    jax.clear_caches()
+
+
+@pytest.mark.parametrize("kernels", ["xla", "native"])
 @pytest.mark.parametrize("transposed", [False, True])
-@pytest.mark.parametrize("rows", [6, 1])
-def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed):
+@pytest.mark.parametrize("rows", [8, 6, 1])
+def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed, kernels, monkeypatch, fresh_traces):
     """bf16 operands, a float32 dot (the form XLA:CPU runs on AMX), the bias added, one rounding.
 
     Summed in bf16, the 256 products of (1 + 2^-7)^2 would lose most of their fractions; the sum,
     260.016, plus a bias of 1 rounds to 262, where rounding first and adding the bias in bf16
-    gives 260 (a tie, to even). One row goes to the dot padded to four, so that XLA:CPU keeps
-    the bf16 kernel.
+    gives 260 (a tie, to even). XLA's dot gets one row padded to four, so that XLA:CPU keeps the
+    bf16 kernel; a few rows times a transposed matrix go to the native kernel where it is built.
     """
+    from emma_jax import native
     from emma_jax.model.layers import flat_affine
 
+    if kernels == "native" and not native.bf16_matvec_available():
+        pytest.skip("the native kernel is not available here (no compiler or no AVX512-BF16)")
+    if kernels == "xla":
+        monkeypatch.setattr(native, "bf16_matvec_available", lambda: False)
     x = jnp.full((rows, 256), 1.0 + 2.0**-7, jnp.bfloat16)
     kernel = jnp.full((4, 256) if transposed else (256, 4), 1.0 + 2.0**-7, jnp.bfloat16)
     bias = jnp.ones((4,), jnp.float32)
     lowered = jax.jit(flat_affine, static_argnames="transposed").lower(x, kernel, bias, transposed=transposed).as_text()
     dot_rows = max(rows, 4)
-    assert f"(tensor<{dot_rows}x256xbf16>, tensor<{'4x256' if transposed else '256x4'}xbf16>) -> tensor<{dot_rows}x4xf32>" in lowered
+    xla_dot = f"(tensor<{dot_rows}x256xbf16>, tensor<{'4x256' if transposed else '256x4'}xbf16>) -> tensor<{dot_rows}x4xf32>"
+    native_call = f"custom_call @{native.TARGET}"
+    if kernels == "native" and transposed and rows <= native.MAX_ROWS:
+        assert native_call in lowered and "dot_general" not in lowered
+    else:
+        assert xla_dot in lowered and native_call not in lowered
     matrix = kernel.T if transposed else kernel
     exact = (x.astype(jnp.float32) @ matrix.astype(jnp.float32) + bias).astype(jnp.bfloat16)
-    got = flat_affine(x, kernel, bias, transposed=transposed)
+    got = jax.jit(flat_affine, static_argnames="transposed")(x, kernel, bias, transposed=transposed)
     assert got.dtype == jnp.bfloat16
     np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(exact, np.float32))
 

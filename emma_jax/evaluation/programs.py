@@ -20,11 +20,12 @@ from typing import Any, Callable
 
 import jax
 
-from emma_jax import files
+from emma_jax import files, native
 
 logger = logging.getLogger(__name__)
 SUBDIRECTORY = "exported"
 SWITCH = "EMMA_JAX_KEEP_PROGRAMS"  # "0": trace in every process even with the cache on
+_NATIVE_CALLS = [jax.export.DisabledSafetyCheck.custom_call(native.TARGET)]  # emma_jax.native's kernel
 
 
 def store_directory() -> Path | None:
@@ -42,7 +43,8 @@ def program_key(name: str, static: str, args: tuple) -> str:
     leaves, tree = jax.tree_util.tree_flatten(args)
     shapes = [str(jax.typeof(x)) for x in leaves]  # shape, dtype and weak type
     device = jax.devices()[0]
-    text = repr((name, static, str(tree), shapes, jax.__version__, jax.lib.__version__, device.platform, device.device_kind))
+    kernels = native.bf16_matvec_available()  # a program with the native kernel runs only where it is registered
+    text = repr((name, static, str(tree), shapes, jax.__version__, jax.lib.__version__, device.platform, device.device_kind, kernels))
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -70,7 +72,7 @@ class ProgramStore:
                 return jax.jit(exported.call)
             except Exception as error:  # an unreadable entry is remade, never fatal
                 logger.warning("%s: cannot read the kept program (%s); tracing it again", path, error)
-        exported = jax.export.export(jitted)(*args)
+        exported = jax.export.export(jitted, disabled_checks=_NATIVE_CALLS)(*args)
         try:
             data = exported.serialize()
         except Exception as error:  # e.g. an argument tree with unregistered nodes

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
+from emma_jax import native
 from emma_jax.model.runtime import Runtime
 
 # Logical axis names of parameters and key activations.
@@ -39,12 +40,45 @@ def matmul_f32(x: jax.Array, w: jax.Array, *, transposed: bool = False) -> jax.A
     XLA:CPU turns a one-row bfloat16 dot into a matrix-vector product that first converts the
     whole matrix to float32, 2x slower than float32 throughout; with more rows it runs its
     bfloat16 kernel, fastest here from four. So fewer bfloat16 rows are padded with zeros to four.
+    The decoding loop's case, up to `native.MAX_ROWS` bfloat16 rows times a transposed bfloat16
+    matrix, runs on CPU in `native.bf16_matvec` where that kernel is available: it reads the
+    matrix about 2x faster than XLA:CPU's bf16 dot (docs/benchmarks.md).
     """
+    if transposed and x.shape[0] <= native.MAX_ROWS and x.dtype == w.dtype == jnp.bfloat16 and native.bf16_matvec_available():
+        return _few_rows_times_transpose(x, w)
+    return _xla_matmul_f32(x, w, transposed)
+
+
+def _xla_matmul_f32(x: jax.Array, w: jax.Array, transposed: bool) -> jax.Array:
     rows = x.shape[0]
     if rows < _MIN_BFLOAT16_ROWS and x.dtype == jnp.bfloat16:
         x = jnp.pad(x, ((0, _MIN_BFLOAT16_ROWS - rows), (0, 0)))
     dims = (((1,), (1 if transposed else 0,)), ((), ()))
     return jax.lax.dot_general(x, w, dims, preferred_element_type=jnp.float32)[:rows]
+
+
+@jax.custom_vjp
+def _few_rows_times_transpose(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x · wᵀ in float32: the native kernel when compiled for CPU, XLA's dot elsewhere.
+
+    The FFI call has no derivative rules, so the VJP is written out: JAX's own for this dot, so
+    that the gradients are the XLA path's bit for bit.
+    """
+    return jax.lax.platform_dependent(x, w, cpu=native.bf16_matvec, default=functools.partial(_xla_matmul_f32, transposed=True))
+
+
+def _few_rows_times_transpose_fwd(x: jax.Array, w: jax.Array):
+    return _few_rows_times_transpose(x, w), (x, w)
+
+
+def _few_rows_times_transpose_bwd(residuals, grad: jax.Array):
+    x, w = residuals
+    grad_x = jnp.dot(grad, w.astype(grad.dtype)).astype(x.dtype)
+    grad_w = jnp.dot(grad.T, x.astype(grad.dtype)).astype(w.dtype)
+    return grad_x, grad_w
+
+
+_few_rows_times_transpose.defvjp(_few_rows_times_transpose_fwd, _few_rows_times_transpose_bwd)
 
 
 def flat_affine(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, transposed: bool = False) -> jax.Array:

@@ -1,0 +1,82 @@
+"""Native CPU kernels, compiled from source on first use and called through XLA's FFI.
+
+One kernel so far: `bf16_matvec`, a few bfloat16 rows times a bfloat16 matrix's transpose,
+which `layers.matmul_f32` uses for the decoding loop's projections (see bf16_matvec.cc and
+docs/benchmarks.md). The shared library is built with the C++ compiler found on the machine
+(`CXX`, else `c++`) against jaxlib's FFI headers, once per source and jaxlib version, into
+`EMMA_JAX_NATIVE_CACHE` (default ~/.cache/emma_jax/native). Where there is no compiler, no x86-64
+CPU with AVX512-BF16, or `EMMA_JAX_NATIVE=0`, `bf16_matvec_available()` is False and callers keep
+XLA's own dots.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import jaxlib
+
+_SOURCE = Path(__file__).with_name("bf16_matvec.cc")
+TARGET = "emma_bf16_matvec"  # the FFI target; jax.export must be told to allow it
+MAX_ROWS = 6  # rows of x up to which the kernel beats XLA:CPU's bf16 dot (6: 1.2x; 8: 0.82x)
+
+
+def _cache_dir() -> Path:
+    default = Path.home() / ".cache" / "emma_jax" / "native"
+    return Path(os.environ.get("EMMA_JAX_NATIVE_CACHE", default))
+
+
+def _build(source: Path, out_dir: Path) -> Path:
+    """The shared library of `source` in `out_dir`, compiled unless there already (atomically)."""
+    digest = hashlib.sha256(source.read_bytes() + jaxlib.__version__.encode()).hexdigest()[:16]
+    library = out_dir / f"{source.stem}-{digest}.so"
+    if library.exists():
+        return library
+    compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+    if compiler is None:
+        raise OSError("no C++ compiler (set CXX)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
+        partial = Path(tmp) / library.name
+        command = [compiler, "-O3", "-std=c++17", "-shared", "-fPIC", "-isystem", jax.ffi.include_dir(),
+                   str(source), "-o", str(partial)]  # fmt: skip
+        result = subprocess.run(command, capture_output=True, text=True)
+        if result.returncode:
+            raise OSError(f"{' '.join(command)} failed:\n{result.stderr[-2000:]}")
+        os.replace(partial, library)
+    return library
+
+
+@functools.cache
+def bf16_matvec_available() -> bool:
+    """Whether the bf16 matrix-vector kernel is built, loaded and registered with XLA:CPU."""
+    if os.environ.get("EMMA_JAX_NATIVE", "1") == "0" or platform.machine() not in ("x86_64", "AMD64"):
+        return False
+    try:
+        library = ctypes.CDLL(str(_build(_SOURCE, _cache_dir())))
+    except OSError as error:
+        logging.warning("emma_jax.native: keeping XLA's dots, the kernel did not build or load: %s", error)
+        return False
+    if not library.EmmaCpuHasAvx512Bf16():
+        return False
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.EmmaBf16MatVec), platform="cpu")
+    return True
+
+
+def bf16_matvec(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x (M, K) · w (N, K)ᵀ, both bfloat16, accumulated and returned in float32 (M, N).
+
+    Call only where `bf16_matvec_available()`; the FFI target has no gradient of its own.
+    """
+    out = jax.ShapeDtypeStruct((x.shape[0], w.shape[0]), jnp.float32)
+    return jax.ffi.ffi_call(TARGET, out)(x, w)
