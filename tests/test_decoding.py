@@ -584,15 +584,16 @@ def test_golden_weights_prepared_decode_the_golden_tokens(golden_dir):
 
 
 def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, monkeypatch):
-    """`generate` traced afresh with the native bf16 kernel on or off."""
+    """`generate` traced afresh with the native bf16 kernel on or off; checks which one it lowered to."""
     from emma_jax import native
 
     with monkeypatch.context() as patch:
         if not native_kernel:
             patch.setattr(native, "bf16_matvec_available", lambda: False)
         jax.clear_caches()
-        out = decoding.generate(model, params, batch, cfg)
-        jax.block_until_ready(out)
+        lowered = jax.jit(lambda p, b: decoding.generate(model, p, b, cfg).tokens).lower(params, batch).as_text()
+        assert (f"custom_call @{native.TARGET}" in lowered) == native_kernel
+        out = jax.block_until_ready(decoding.generate(model, params, batch, cfg))
     jax.clear_caches()
     return out
 
@@ -613,8 +614,6 @@ def test_native_kernel_decodes_the_tokens_of_xla_in_bfloat16(tiny, num_beams, ba
     batch = {k: v[:batch_size] for k, v in batch.items()}
     prepared_model, prepared = decoding.prepare(Emma(CONFIG, Runtime(jnp.bfloat16)), params)
     cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH, num_beams=num_beams)
-    lowered = jax.jit(lambda p, b: decoding.generate(prepared_model, p, b, cfg).tokens).lower(prepared, batch).as_text()
-    assert "custom_call @emma_bf16_matvec" in lowered
     got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, monkeypatch=monkeypatch)
     want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, monkeypatch=monkeypatch)
     np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))

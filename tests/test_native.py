@@ -78,6 +78,19 @@ def _available_in_subprocess(tmp_path, **env) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environ, timeout=300)
 
 
+@needs_kernel
+def test_builds_into_an_empty_cache_once(tmp_path):
+    """A fresh cache directory gets the compiled library (and no leftovers); a second process loads it."""
+    first = _available_in_subprocess(tmp_path)
+    assert "available True" in first.stdout, first.stderr
+    (library,) = (tmp_path / "native").iterdir()
+    assert library.suffix == ".so"
+    built = library.stat().st_mtime_ns
+    second = _available_in_subprocess(tmp_path)
+    assert "available True" in second.stdout, second.stderr
+    assert library.stat().st_mtime_ns == built
+
+
 def test_switched_off_keeps_xla_and_builds_nothing(tmp_path):
     result = _available_in_subprocess(tmp_path, EMMA_JAX_NATIVE="0")
     assert "available False" in result.stdout, result.stderr

@@ -29,6 +29,8 @@ import jaxlib
 _SOURCE = Path(__file__).with_name("bf16_matvec.cc")
 TARGET = "emma_bf16_matvec"  # the FFI target; jax.export must be told to allow it
 MAX_ROWS = 6  # rows of x up to which the kernel beats XLA:CPU's bf16 dot (6: 1.2x; 8: 0.82x)
+_BUILD_TIMEOUT_S = 300
+logger = logging.getLogger(__name__)
 
 
 def _cache_dir() -> Path:
@@ -50,7 +52,10 @@ def _build(source: Path, out_dir: Path) -> Path:
         partial = Path(tmp) / library.name
         command = [compiler, "-O3", "-std=c++17", "-shared", "-fPIC", "-isystem", jax.ffi.include_dir(),
                    str(source), "-o", str(partial)]  # fmt: skip
-        result = subprocess.run(command, capture_output=True, text=True)
+        try:
+            result = subprocess.run(command, capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S)
+        except subprocess.TimeoutExpired as error:
+            raise OSError(f"{' '.join(command)} ran past {_BUILD_TIMEOUT_S} s") from error
         if result.returncode:
             raise OSError(f"{' '.join(command)} failed:\n{result.stderr[-2000:]}")
         os.replace(partial, library)
@@ -65,7 +70,7 @@ def bf16_matvec_available() -> bool:
     try:
         library = ctypes.CDLL(str(_build(_SOURCE, _cache_dir())))
     except OSError as error:
-        logging.warning("emma_jax.native: keeping XLA's dots, the kernel did not build or load: %s", error)
+        logger.warning("emma_jax.native: keeping XLA's dots, the kernel did not build or load: %s", error)
         return False
     if not library.EmmaCpuHasAvx512Bf16():
         return False
