@@ -1,5 +1,6 @@
 """Test setup: 8 fake CPU devices (set before jax is imported) and the shared reference data."""
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -43,3 +44,35 @@ def golden_dir(shared_dir) -> Path:
 @pytest.fixture(scope="session")
 def fixtures_dir(shared_dir) -> Path:
     return FIXTURES_DIR
+
+
+@pytest.fixture
+def native_kernel() -> None:
+    """Skips the test where emma_jax.native's bf16 kernel cannot run (no C++ compiler, or a CPU
+    without AVX512-BF16); everything else there runs on XLA's dots."""
+    from emma_jax import native
+
+    if not native.bf16_matvec_available():
+        pytest.skip("the native kernel is not available here (no C++ compiler, or no AVX512-BF16)")
+
+
+@pytest.fixture
+def traced_with(monkeypatch):
+    """`with traced_with(native_kernel=False):` traces inside it on XLA's dots instead of the native
+    kernel. The choice is made when tracing, so JAX's trace caches are emptied on entry and exit."""
+    import jax
+
+    from emma_jax import native
+
+    @contextlib.contextmanager
+    def choice(*, native_kernel: bool):
+        with monkeypatch.context() as patch:
+            if not native_kernel:
+                patch.setattr(native, "bf16_matvec_available", lambda: False)
+            jax.clear_caches()
+            try:
+                yield
+            finally:
+                jax.clear_caches()
+
+    return choice

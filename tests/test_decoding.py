@@ -583,53 +583,41 @@ def test_golden_weights_prepared_decode_the_golden_tokens(golden_dir):
         np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=1e-5)
 
 
-def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, monkeypatch):
+def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, traced_with):
     """`generate` traced afresh with the native bf16 kernel on or off; checks which one it lowered to."""
     from emma_jax import native
 
-    with monkeypatch.context() as patch:
-        if not native_kernel:
-            patch.setattr(native, "bf16_matvec_available", lambda: False)
-        jax.clear_caches()
+    with traced_with(native_kernel=native_kernel):
         lowered = jax.jit(lambda p, b: decoding.generate(model, p, b, cfg).tokens).lower(params, batch).as_text()
         assert (f"custom_call @{native.TARGET}" in lowered) == native_kernel
-        out = jax.block_until_ready(decoding.generate(model, params, batch, cfg))
-    jax.clear_caches()
-    return out
-
-
-def native_kernel_or_skip():
-    from emma_jax import native
-
-    if not native.bf16_matvec_available():
-        pytest.skip("the native kernel is not available here (no compiler or no AVX512-BF16)")
+        return jax.block_until_ready(decoding.generate(model, params, batch, cfg))
 
 
 @pytest.mark.parametrize("num_beams, batch_size", [(1, 3), (5, 1)])
-def test_native_kernel_decodes_the_tokens_of_xla_in_bfloat16(tiny, num_beams, batch_size, monkeypatch):
+@pytest.mark.usefixtures("native_kernel")
+def test_native_kernel_decodes_the_tokens_of_xla_in_bfloat16(tiny, num_beams, batch_size, traced_with):
     """bf16 prepared decoding, the loop's projections in the native kernel (3 rows; 5 beams) or in
     XLA's dots: the same tokens, and scores to bf16 rounding."""
-    native_kernel_or_skip()
     model, params, batch = tiny
     batch = {k: v[:batch_size] for k, v in batch.items()}
     prepared_model, prepared = decoding.prepare(Emma(CONFIG, Runtime(jnp.bfloat16)), params)
     cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH, num_beams=num_beams)
-    got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, monkeypatch=monkeypatch)
-    want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, monkeypatch=monkeypatch)
+    got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, traced_with=traced_with)
+    want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, traced_with=traced_with)
     np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
     np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=2e-2)
 
 
-def test_golden_weights_native_kernel_decodes_as_xla_in_bfloat16(golden_dir, monkeypatch):
+@pytest.mark.usefixtures("native_kernel")
+def test_golden_weights_native_kernel_decodes_as_xla_in_bfloat16(golden_dir, traced_with):
     """On the original's weights in bf16, greedy and 2-beam tokens are the same with the native
     kernel as with XLA's dots."""
-    native_kernel_or_skip()
     config, params, batch = load_golden(golden_dir, "emma_small_public")
     prepared_model, prepared = decoding.prepare(Emma(config, Runtime(jnp.bfloat16)), params)
     for beams in (1, 2):
         cfg = decoding.DecodingConfig(max_length=8, min_length=8, num_beams=beams)
-        got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, monkeypatch=monkeypatch)
-        want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, monkeypatch=monkeypatch)
+        got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, traced_with=traced_with)
+        want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, traced_with=traced_with)
         np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
 
 

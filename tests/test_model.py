@@ -160,18 +160,10 @@ def test_valid_inputs_pass_and_all_problems_are_listed(batch):
     assert "visual_token_ids" in str(error.value) and "object_features" in str(error.value)
 
 
-@pytest.fixture
-def fresh_traces():
-    """JAX's trace caches emptied before and after: the kernel choice is made when tracing."""
-    jax.clear_caches()
-    yield
-    jax.clear_caches()
-
-
 @pytest.mark.parametrize("kernels", ["xla", "native"])
 @pytest.mark.parametrize("transposed", [False, True])
 @pytest.mark.parametrize("rows", [8, 6, 1])
-def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed, kernels, monkeypatch, fresh_traces):
+def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed, kernels, request, traced_with):
     """bf16 operands, a float32 dot (the form XLA:CPU runs on AMX), the bias added, one rounding.
 
     Summed in bf16, the 256 products of (1 + 2^-7)^2 would lose most of their fractions; the sum,
@@ -182,14 +174,15 @@ def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed, kernels, 
     from emma_jax import native
     from emma_jax.model.layers import flat_affine
 
-    if kernels == "native" and not native.bf16_matvec_available():
-        pytest.skip("the native kernel is not available here (no compiler or no AVX512-BF16)")
-    if kernels == "xla":
-        monkeypatch.setattr(native, "bf16_matvec_available", lambda: False)
+    if kernels == "native":
+        request.getfixturevalue("native_kernel")  # skips where the kernel cannot run
     x = jnp.full((rows, 256), 1.0 + 2.0**-7, jnp.bfloat16)
     kernel = jnp.full((4, 256) if transposed else (256, 4), 1.0 + 2.0**-7, jnp.bfloat16)
     bias = jnp.ones((4,), jnp.float32)
-    lowered = jax.jit(flat_affine, static_argnames="transposed").lower(x, kernel, bias, transposed=transposed).as_text()
+    affine = jax.jit(flat_affine, static_argnames="transposed")
+    with traced_with(native_kernel=kernels == "native"):
+        lowered = affine.lower(x, kernel, bias, transposed=transposed).as_text()
+        got = affine(x, kernel, bias, transposed=transposed)
     dot_rows = max(rows, 4)
     xla_dot = f"(tensor<{dot_rows}x256xbf16>, tensor<{'4x256' if transposed else '256x4'}xbf16>) -> tensor<{dot_rows}x4xf32>"
     native_call = f"custom_call @{native.TARGET}"
@@ -199,7 +192,6 @@ def test_flat_affine_accumulates_bfloat16_in_float32(rows, transposed, kernels, 
         assert xla_dot in lowered and native_call not in lowered
     matrix = kernel.T if transposed else kernel
     exact = (x.astype(jnp.float32) @ matrix.astype(jnp.float32) + bias).astype(jnp.bfloat16)
-    got = jax.jit(flat_affine, static_argnames="transposed")(x, kernel, bias, transposed=transposed)
     assert got.dtype == jnp.bfloat16
     np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(exact, np.float32))
 

@@ -12,9 +12,7 @@ import pytest
 from emma_jax import native
 from emma_jax.model import layers
 
-needs_kernel = pytest.mark.skipif(
-    not native.bf16_matvec_available(), reason="the native kernel is not available here (no compiler or no AVX512-BF16)"
-)
+needs_kernel = pytest.mark.usefixtures("native_kernel")  # tests/conftest.py: skips where it cannot run
 
 
 def bf16_operands(rows: int, n: int, k: int, seed: int = 0) -> tuple[jax.Array, jax.Array]:
@@ -52,29 +50,28 @@ def test_kernel_runs_inside_a_loop_and_agrees_with_xla():
 
 
 @needs_kernel
-def test_gradient_through_the_native_path_is_xla_s(monkeypatch):
+def test_gradient_through_the_native_path_is_xla_s(traced_with):
     """`matmul_f32` with few rows and a transposed matrix is differentiable (its custom VJP runs
     XLA's dots), with the gradients of the XLA path."""
     x, w = bf16_operands(3, 40, 24, seed=1)
     cotangent = jnp.asarray(np.random.default_rng(2).standard_normal((3, 40)), jnp.float32)
+    product = lambda x, w: layers.matmul_f32(x, w, transposed=True)
+    loss = lambda x, w: jnp.sum(product(x, w) * cotangent)
 
-    def grads():
-        jax.clear_caches()
-        loss = lambda x, w: jnp.sum(layers.matmul_f32(x, w, transposed=True) * cotangent)
-        return jax.jit(jax.grad(loss, argnums=(0, 1)))(x, w)
+    def grads(native_kernel: bool):
+        with traced_with(native_kernel=native_kernel):
+            assert ("custom_call" in jax.jit(product).lower(x, w).as_text()) == native_kernel
+            return jax.jit(jax.grad(loss, argnums=(0, 1)))(x, w)
 
-    native_x, native_w = grads()
-    assert "custom_call" in jax.jit(lambda x, w: layers.matmul_f32(x, w, transposed=True)).lower(x, w).as_text()
-    monkeypatch.setattr(native, "bf16_matvec_available", lambda: False)
-    xla_x, xla_w = grads()
-    jax.clear_caches()
+    (native_x, native_w), (xla_x, xla_w) = grads(True), grads(False)
     np.testing.assert_array_equal(np.asarray(native_x, np.float32), np.asarray(xla_x, np.float32))
     np.testing.assert_array_equal(np.asarray(native_w, np.float32), np.asarray(xla_w, np.float32))
 
 
 def _available_in_subprocess(tmp_path, **env) -> subprocess.CompletedProcess:
     script = "from emma_jax import native; print('available', native.bf16_matvec_available())"
-    environ = {**os.environ, "EMMA_JAX_NATIVE_CACHE": str(tmp_path / "native"), **env}
+    inherited = {k: v for k, v in os.environ.items() if k not in ("EMMA_JAX_NATIVE", "CXX")}  # only what `env` says
+    environ = {**inherited, "EMMA_JAX_NATIVE_CACHE": str(tmp_path / "native"), **env}
     return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environ, timeout=300)
 
 
