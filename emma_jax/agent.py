@@ -37,9 +37,10 @@ class Policy:
     variant: str  # vocabulary variant of the model: cr, action or combined
 
     @classmethod
-    def prepared(cls, model: Any, params: Mapping[str, Any], variant: str) -> "Policy":
-        """A policy holding `decoding.prepare(model, params)`, the pair that decodes fastest."""
-        return cls(*decoding.prepare(model, params), variant)
+    def prepared(cls, model: Any, params: Mapping[str, Any], variant: str, *, weight_format: str = "float") -> "Policy":
+        """A policy holding `decoding.prepare(model, params, weight_format=…)`, the pair that
+        decodes fastest ("int8": faster batch-1 greedy decoding, not the same function)."""
+        return cls(*decoding.prepare(model, params, weight_format=weight_format), variant)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,12 +24,18 @@ step must read the decoder weights it uses (all decoder parameters but the cross
 key/value projections, which run once, plus the tied output embedding), and the bound is one
 step per median time of a jitted matrix-vector product over that many float32 bytes.
 `roofline_bfloat16_tokens_per_s` is the same pass over half the bytes, what bfloat16 weights
-occupy. Each batch-1 greedy case adds `of_roofline`, its loop's tokens/s over its dtype's bound.
+occupy, and `roofline_int8_tokens_per_s` a quarter of them. Each batch-1 greedy case adds
+`of_roofline`, its loop's tokens/s over its weights' bound.
+
+`--weight_formats=float,int8` also times `decoding.prepare(..., weight_format="int8")`: every
+matrix rounded to int8 with a scale per row, its loop steps in emma_jax.native's int8 kernel
+(`native_int8_kernel_available`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import statistics
@@ -54,6 +60,7 @@ flags.DEFINE_integer("objects", 36, "objects in the one frame")
 flags.DEFINE_integer("text_tokens", 40, "text tokens")
 flags.DEFINE_integer("repeats", 5, "timed calls after the compiling one")
 flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time")
+flags.DEFINE_list("weight_formats", ["float"], 'weights to time: "float" and/or "int8" (decoding.prepare)')
 flags.DEFINE_bool("plain", False, "decode with the stored float32 'in_out' parameters, not decoding.prepare's")
 flags.DEFINE_string("output", None, "JSON file for the results")
 
@@ -147,26 +154,35 @@ def roofline_tokens_per_s(weight_bytes: int) -> float:
 
 def main(argv):
     del argv
+    if FLAGS.plain and FLAGS.weight_formats != ["float"]:
+        raise app.UsageError("--plain times the stored float parameters; it takes no --weight_formats")
     results = []
     for name in FLAGS.models:
         params = jax.device_put(random_params(Emma(get_preset(name))))
         weight_bytes = step_weight_bytes(params)
-        bounds = {"float32": roofline_tokens_per_s(weight_bytes), "bfloat16": roofline_tokens_per_s(weight_bytes // 2)}
+        bounds = {"float32": roofline_tokens_per_s(weight_bytes), "bfloat16": roofline_tokens_per_s(weight_bytes // 2),
+                  "int8": roofline_tokens_per_s(weight_bytes // 4)}  # fmt: skip
         roofline = {"model": name, "step_weight_mb": round(weight_bytes / 1e6, 1),
                     "roofline_tokens_per_s": round(bounds["float32"], 1),
-                    "roofline_bfloat16_tokens_per_s": round(bounds["bfloat16"], 1)}  # fmt: skip
+                    "roofline_bfloat16_tokens_per_s": round(bounds["bfloat16"], 1),
+                    "roofline_int8_tokens_per_s": round(bounds["int8"], 1)}  # fmt: skip
         print(json.dumps(roofline), flush=True)
         results.append(roofline)
-        for dtype in FLAGS.dtypes:
+        for dtype, weight_format in itertools.product(FLAGS.dtypes, FLAGS.weight_formats):
             model = Emma(get_preset(name), Runtime(dtype))
-            model, dtype_params = (model, params) if FLAGS.plain else decoding.prepare(model, params)
+            if FLAGS.plain:
+                dtype_params = params
+            else:
+                model, dtype_params = decoding.prepare(model, params, weight_format=weight_format)
             for case in FLAGS.cases:
                 batch_size, beams = (int(v) for v in case.split("x"))
-                result = {"model": name, "dtype": dtype, "prepared": not FLAGS.plain,
-                          **time_case(model, dtype_params, batch_size, beams)}  # fmt: skip
-                if case == "1x1" and dtype in bounds:
-                    result["of_roofline"] = round(result["loop_tokens_per_s"] / bounds[dtype], 3)
+                result = {"model": name, "dtype": dtype, "weight_format": model.runtime.weight_format,
+                          "prepared": not FLAGS.plain, **time_case(model, dtype_params, batch_size, beams)}  # fmt: skip
+                bound = bounds["int8" if model.runtime.weight_format == "int8" else dtype]
+                if case == "1x1":
+                    result["of_roofline"] = round(result["loop_tokens_per_s"] / bound, 3)
                 result["native_kernel_available"] = native.bf16_matvec_available()
+                result["native_int8_kernel_available"] = native.int8_matvec_available()
                 result["load_average_1m"] = round(os.getloadavg()[0], 2)
                 print(json.dumps(result), flush=True)
                 results.append(result)

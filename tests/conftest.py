@@ -57,9 +57,19 @@ def native_kernel() -> None:
 
 
 @pytest.fixture
+def native_int8_kernel() -> None:
+    """Skips the test where emma_jax.native's int8 kernel cannot run (no C++ compiler, or a CPU
+    without AVX512-VNNI)."""
+    from emma_jax import native
+
+    if not native.int8_matvec_available():
+        pytest.skip("the native int8 kernel is not available here (no C++ compiler, or no AVX512-VNNI)")
+
+
+@pytest.fixture
 def traced_with(monkeypatch):
     """`with traced_with(native_kernel=False):` traces inside it on XLA's dots instead of the native
-    kernel. The choice is made when tracing, so JAX's trace caches are emptied on entry and exit."""
+    kernels. The choice is made when tracing, so JAX's trace caches are emptied on entry and exit."""
     import jax
 
     from emma_jax import native
@@ -69,6 +79,7 @@ def traced_with(monkeypatch):
         with monkeypatch.context() as patch:
             if not native_kernel:
                 patch.setattr(native, "bf16_matvec_available", lambda: False)
+                patch.setattr(native, "int8_matvec_available", lambda: False)
             jax.clear_caches()
             try:
                 yield

@@ -583,13 +583,14 @@ def test_golden_weights_prepared_decode_the_golden_tokens(golden_dir):
         np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), rtol=1e-5)
 
 
-def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, traced_with):
-    """`generate` traced afresh with the native bf16 kernel on or off; checks which one it lowered to."""
+def decode_with_kernels(model, params, batch, cfg, *, native_kernel: bool, traced_with, target: str | None = None):
+    """`generate` traced afresh with the native kernels on or off; checks that it lowered to
+    `target` (default: the bf16 kernel's) exactly when they are on."""
     from emma_jax import native
 
     with traced_with(native_kernel=native_kernel):
         lowered = jax.jit(lambda p, b: decoding.generate(model, p, b, cfg).tokens).lower(params, batch).as_text()
-        assert (f"custom_call @{native.TARGET}" in lowered) == native_kernel
+        assert (f"custom_call @{target or native.TARGET}" in lowered) == native_kernel
         return jax.block_until_ready(decoding.generate(model, params, batch, cfg))
 
 
@@ -618,6 +619,79 @@ def test_golden_weights_native_kernel_decodes_as_xla_in_bfloat16(golden_dir, tra
         cfg = decoding.DecodingConfig(max_length=8, min_length=8, num_beams=beams)
         got = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=True, traced_with=traced_with)
         want = decode_with_kernels(prepared_model, prepared, batch, cfg, native_kernel=False, traced_with=traced_with)
+        np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
+
+
+def test_int8_weights_round_each_step_matrix_per_row(tiny):
+    """`prepare(weight_format="int8")`: the decoder's per-step kernels and the word embeddings
+    become int8 with a float32 scale per output row (w ≈ q · scale to half a step, 127 the
+    largest |q|); the encoder's and the cross-attention key/value kernels stay float."""
+    _, params, _ = tiny
+    model, prepared = decoding.prepare(Emma(CONFIG, Runtime(jnp.bfloat16)), params, weight_format="int8")
+    assert model.runtime.weight_format == "int8"
+    check_params(prepared, model)
+    float_model, floats = decoding.prepare(Emma(CONFIG), params)
+    layer, float_layer = prepared["decoder"]["layers_0"], floats["decoder"]["layers_0"]
+    for matrix, original in [
+        (layer["self_attn"]["q_proj"], float_layer["self_attn"]["q_proj"]),
+        (layer["encoder_attn"]["out_proj"], float_layer["encoder_attn"]["out_proj"]),
+        (layer["fc2"], float_layer["fc2"]),
+        ({"kernel": prepared["word_embeddings"]["embedding"], "kernel_scale": prepared["word_embeddings_scale"]},
+         {"kernel": floats["word_embeddings"]["embedding"]}),
+    ]:  # fmt: skip
+        q, scale = np.asarray(matrix["kernel"]), np.asarray(matrix["kernel_scale"])
+        w = np.asarray(original["kernel"], np.float32)
+        assert q.dtype == np.int8 and scale.dtype == np.float32 and scale.shape == q.shape[: scale.ndim]
+        per_row = scale.reshape(scale.shape + (1,) * (q.ndim - scale.ndim))
+        assert np.all(np.abs(q * per_row - w) <= per_row / 2 * (1 + 1e-6))
+        largest = np.abs(q).reshape(scale.size, -1).max(axis=1)
+        zero_rows = np.abs(w).reshape(scale.size, -1).max(axis=1) == 0  # the pad embedding row: q 0, scale 1
+        assert np.all(largest[~zero_rows] == 127) and np.all(largest[zero_rows] == 0)
+        assert np.all(scale.reshape(-1)[zero_rows] == 1)
+    assert prepared["encoder"]["layers_0"]["fc1"]["kernel"].dtype == jnp.bfloat16
+    assert prepared["decoder"]["layers_0"]["encoder_attn"]["k_proj"]["kernel"].dtype == jnp.bfloat16
+    assert "kernel_scale" not in prepared["decoder"]["layers_0"]["encoder_attn"]["v_proj"]
+
+
+def test_int8_weights_need_the_out_in_layout_and_a_known_format(tiny):
+    _, params, _ = tiny
+    with pytest.raises(ValueError, match='needs kernel_layout "out_in"'):
+        Runtime(weight_format="int8")
+    with pytest.raises(ValueError, match="weight_format must be one of"):
+        Runtime(weight_format="int4")
+    with pytest.raises(ValueError, match='weight_format must be "float" or "int8"'):
+        decoding.prepare(Emma(CONFIG), params, weight_format="int4")
+
+
+@pytest.mark.parametrize("case", ["emma_small_public", pytest.param("emma_small_multiframe_public", marks=pytest.mark.slow)])
+def test_golden_weights_in_int8_decode_the_float_tokens(golden_dir, case):
+    """On the original's weights, int8 weights keep the tokens of float weights: in float32 for 1,
+    2 and 5 beams, in bfloat16 for 1 and 2 (in bfloat16 with 5 beams, the multi-frame batch's
+    first row ends on another beam: docs/benchmarks.md)."""
+    config, params, batch = load_golden(golden_dir, case)
+    for dtype, beams in [(jnp.float32, (1, 2, 5)), (jnp.bfloat16, (1, 2))]:
+        float_pair = decoding.prepare(Emma(config, Runtime(dtype)), params)
+        int8_pair = decoding.prepare(Emma(config, Runtime(dtype)), params, weight_format="int8")
+        for num_beams in beams:
+            cfg = decoding.DecodingConfig(max_length=20, min_length=1, num_beams=num_beams)
+            want, got = (decoding.generate(*pair, batch, cfg) for pair in (float_pair, int8_pair))
+            np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
+            np.testing.assert_allclose(np.asarray(got.scores), np.asarray(want.scores), atol=1e-2)
+
+
+@pytest.mark.usefixtures("native_int8_kernel")
+def test_native_int8_kernel_decodes_the_tokens_of_xla(tiny, traced_with):
+    """int8 prepared decoding in bf16, the loop's projections in the native int8 kernel or in XLA's
+    dot of the int8 matrices: the same tokens (greedy, 3 rows; 5 beams, 1 row)."""
+    from emma_jax import native
+
+    model, params, batch = tiny
+    prepared_model, prepared = decoding.prepare(Emma(CONFIG, Runtime(jnp.bfloat16)), params, weight_format="int8")
+    for num_beams, batch_size in [(1, 3), (5, 1)]:
+        rows = {k: v[:batch_size] for k, v in batch.items()}
+        cfg = decoding.DecodingConfig(max_length=LENGTH, min_length=LENGTH, num_beams=num_beams)
+        got = decode_with_kernels(prepared_model, prepared, rows, cfg, native_kernel=True, traced_with=traced_with, target=native.INT8_TARGET)
+        want = decode_with_kernels(prepared_model, prepared, rows, cfg, native_kernel=False, traced_with=traced_with, target=native.INT8_TARGET)
         np.testing.assert_array_equal(np.asarray(got.tokens), np.asarray(want.tokens))
 
 

@@ -36,7 +36,7 @@ from flax.linen import meta
 from emma_jax import vocabulary
 from emma_jax.evaluation import programs
 from emma_jax.model import Emma
-from emma_jax.model.params import with_kernel_layout
+from emma_jax.model.params import quantize_weights, with_kernel_layout
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _NEG_INF = -jnp.inf
@@ -566,23 +566,33 @@ def _matrices_in_compute_dtype(params: Any, dtype: Any) -> Any:
     """Float parameters of two or more axes cast to `dtype` once, not in every decoding step.
 
     The model casts each of them to its compute dtype before use, so values are unchanged;
-    vectors (layer-norm scales, most biases) stay as stored.
+    vectors (layer-norm scales, most biases), int8 matrices and their float32 row scales stay
+    as stored.
     """
-    def cast(x):
-        return x.astype(dtype) if x.ndim >= 2 and jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype else x
+    def cast(path, x):
+        is_scale = str(getattr(path[-1], "key", "")).endswith("_scale")
+        floating = jnp.issubdtype(x.dtype, jnp.floating)
+        return x.astype(dtype) if x.ndim >= 2 and floating and x.dtype != dtype and not is_scale else x
 
-    return jax.tree.map(cast, params)
+    return jax.tree_util.tree_map_with_path(cast, params)
 
 
-def prepare(model: Emma, params: Mapping[str, Any]) -> tuple[Emma, Any]:
+def prepare(model: Emma, params: Mapping[str, Any], *, weight_format: str = "float") -> tuple[Emma, Any]:
     """The (model, params) pair `generate` runs fastest with; call it once per checkpoint.
 
     Kernels move to the "out_in" layout (torch's (out, in)) and the weight matrices to the
     compute dtype. XLA:CPU multiplies activations by a transposed kernel faster, most of all in
     bfloat16 (docs/benchmarks.md), and the once-per-call cast of `generate` is then a no-op.
     The pair computes what (model, params) computes, up to the order of float32 summation.
+    `weight_format="int8"` then rounds the matrices to int8 with a scale per row
+    (`params.quantize_weights`): half bfloat16's bytes per decoding step, and not the same
+    function: check its outputs on your own checkpoint (docs/benchmarks.md has ours).
     """
     model, params = with_kernel_layout(model, meta.unbox(params), "out_in")
+    if weight_format == "int8":
+        model, params = quantize_weights(model, params)
+    elif weight_format != "float":
+        raise ValueError(f'weight_format must be "float" or "int8", got {weight_format!r}')
     return model, _matrices_in_compute_dtype(params, model.runtime.dtype)
 
 

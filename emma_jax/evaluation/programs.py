@@ -25,7 +25,7 @@ from emma_jax import files, native
 logger = logging.getLogger(__name__)
 SUBDIRECTORY = "exported"
 SWITCH = "EMMA_JAX_KEEP_PROGRAMS"  # "0": trace in every process even with the cache on
-_NATIVE_CALLS = [jax.export.DisabledSafetyCheck.custom_call(native.TARGET)]  # emma_jax.native's kernel
+_NATIVE_CALLS = [jax.export.DisabledSafetyCheck.custom_call(t) for t in (native.TARGET, native.INT8_TARGET)]  # emma_jax.native's kernels
 
 
 def store_directory() -> Path | None:
@@ -43,7 +43,7 @@ def program_key(name: str, static: str, args: tuple) -> str:
     leaves, tree = jax.tree_util.tree_flatten(args)
     shapes = [str(jax.typeof(x)) for x in leaves]  # shape, dtype and weak type
     device = jax.devices()[0]
-    kernels = native.bf16_matvec_available()  # a program with the native kernel runs only where it is registered
+    kernels = (native.bf16_matvec_available(), native.int8_matvec_available())  # a program with a native kernel runs only where it is registered
     text = repr((name, static, str(tree), shapes, jax.__version__, jax.lib.__version__, device.platform, device.device_kind, kernels))
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 

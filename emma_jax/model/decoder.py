@@ -38,7 +38,12 @@ class DecoderAttention(nn.Module):
         cfg = self.config
         kw = dict(std=cfg.init_std, runtime=self.runtime)
         heads, head_dim = cfg.decoder_attention_heads, cfg.decoder_head_dim
-        project = lambda name, h: head_projection(heads, head_dim, name=name, **kw)(h)
+        # Cross-attention keys and values are projected once per call, not per step: float weights.
+        per_call_kw = dict(kw, runtime=self.runtime.replace(weight_format="float")) if self.is_cross_attention else kw
+
+        def project(name: str, h: jax.Array) -> jax.Array:
+            return head_projection(heads, head_dim, name=name, **(kw if name == "q_proj" else per_call_kw))(h)
+
         query = project("q_proj", y) * head_dim**-0.5
         keys_from = keys_from if self.is_cross_attention else y
         if not self.decode:

@@ -18,7 +18,18 @@ from emma_jax import vocabulary
 from emma_jax.configs import EmmaConfig
 from emma_jax.model.decoder import Decoder
 from emma_jax.model.encoder import Encoder
-from emma_jax.model.layers import EMBED, VOCAB, ExampleDropout, dense, layer_norm, matmul_f32, read_rows_bitwise, zeros_init
+from emma_jax.model.layers import (
+    EMBED,
+    VOCAB,
+    ExampleDropout,
+    dense,
+    layer_norm,
+    matmul_f32,
+    matmul_int8,
+    ones_init,
+    read_rows_bitwise,
+    zeros_init,
+)  # fmt: skip
 from emma_jax.model.runtime import Runtime
 
 
@@ -75,15 +86,20 @@ class Emma(nn.Module):
     def setup(self):
         cfg, runtime = self.config, self.runtime
         vocab = padded_vocab_size(cfg.vocab_size, self.vocab_pad_multiple)
-        self.word_embeddings = nn.Embed(
-            vocab, cfg.d_model, embedding_init=_word_embedding_init(cfg.init_std, cfg.pad_token_id),
-            dtype=runtime.dtype, param_dtype=runtime.param_dtype,
-        )  # fmt: skip
+        if runtime.weight_format == "int8":
+            self.word_embeddings = nn.Embed(vocab, cfg.d_model, embedding_init=zeros_init((VOCAB, EMBED)), param_dtype=jnp.int8)
+            self.word_embeddings_scale = self.param("word_embeddings_scale", ones_init((VOCAB,)), (vocab,), jnp.float32)
+        else:
+            self.word_embeddings = nn.Embed(
+                vocab, cfg.d_model, embedding_init=_word_embedding_init(cfg.init_std, cfg.pad_token_id),
+                dtype=runtime.dtype, param_dtype=runtime.param_dtype,
+            )  # fmt: skip
         self.final_logits_bias = self.param("final_logits_bias", zeros_init((VOCAB,)), (vocab,), runtime.param_dtype)
-        self.image_position_projection = dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, runtime=runtime)
-        self.scene_embeddings = VisualEmbedding(cfg, runtime, "scene_features")
-        self.object_embeddings = VisualEmbedding(cfg, runtime, "object_features")
-        self.encoder = Encoder(cfg, runtime)
+        encoder_runtime = runtime.replace(weight_format="float")  # int8 is for the weights each decoding step reads
+        self.image_position_projection = dense(cfg.d_model, "coords", EMBED, std=cfg.init_std, runtime=encoder_runtime)
+        self.scene_embeddings = VisualEmbedding(cfg, encoder_runtime, "scene_features")
+        self.object_embeddings = VisualEmbedding(cfg, encoder_runtime, "object_features")
+        self.encoder = Encoder(cfg, encoder_runtime)
         self.decoder = Decoder(cfg, runtime)
 
     def encode(
@@ -173,16 +189,23 @@ class Emma(nn.Module):
         Casting after the gather keeps the backward's scatter-adds in the table's dtype, where XLA
         merges the five lookups (four in the encoder, one in the decoder) into one scatter onto the
         LM head's gradient. Cast first (as `nn.Embed` does), each lookup scatters into a zeroed
-        bfloat16 table of its own, five live at once. `decode` reads the rows bitwise.
+        bfloat16 table of its own, five live at once. `decode` reads the rows bitwise. An int8
+        table's rows are scaled by their float32 scales.
         """
         table = self.word_embeddings.embedding
         take = lambda t: jnp.take(t, ids, axis=0)
+        if self.runtime.weight_format == "int8":
+            return (take(table).astype(jnp.float32) * take(self.word_embeddings_scale)[..., None]).astype(self.runtime.dtype)
         return (read_rows_bitwise(table, take) if decode else take(table)).astype(self.runtime.dtype)
 
     def lm_logits(self, hidden: jax.Array) -> jax.Array:
         """hidden · E^T + final_logits_bias in float32, vocabulary padding removed."""
-        table = self.word_embeddings.embedding.astype(self.runtime.dtype)
-        flat = matmul_f32(hidden.reshape(-1, hidden.shape[-1]).astype(self.runtime.dtype), table, transposed=True)
+        rows = hidden.reshape(-1, hidden.shape[-1]).astype(self.runtime.dtype)
+        table = self.word_embeddings.embedding
+        if self.runtime.weight_format == "int8":
+            flat = matmul_int8(rows, table, self.word_embeddings_scale)
+        else:
+            flat = matmul_f32(rows, table.astype(self.runtime.dtype), transposed=True)
         logits = flat.reshape(hidden.shape[:-1] + (-1,)) + self.final_logits_bias.astype(jnp.float32)
         return logits[..., : self.config.vocab_size]
 

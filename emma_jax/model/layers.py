@@ -31,6 +31,10 @@ def zeros_init(axes: Sequence[str]):
     return nn.with_logical_partitioning(nn.initializers.zeros_init(), tuple(axes))
 
 
+def ones_init(axes: Sequence[str]):
+    return nn.with_logical_partitioning(nn.initializers.ones_init(), tuple(axes))
+
+
 _MIN_BFLOAT16_ROWS = 4
 
 
@@ -81,6 +85,27 @@ def _few_rows_times_transpose_bwd(residuals, grad: jax.Array):
 _few_rows_times_transpose.defvjp(_few_rows_times_transpose_fwd, _few_rows_times_transpose_bwd)
 
 
+def matmul_int8(x: jax.Array, w: jax.Array, scale: jax.Array) -> jax.Array:
+    """x (M, K) times the transpose of an int8 matrix w (N, K) whose row n stands for w[n] · scale[n].
+
+    Float32 result. Up to `native.INT8_MAX_ROWS` rows (the decoding loop) run on CPU in
+    `native.int8_matvec` where it is available, which reads half the bytes of bfloat16 and rounds
+    x to int16 per row; otherwise XLA multiplies x by w in x's dtype (exact for int8) and scales
+    the product. Not differentiable: int8 weights are for decoding.
+    """
+    if x.shape[0] <= native.INT8_MAX_ROWS and native.int8_matvec_available():
+        return jax.lax.platform_dependent(x, w, scale, cpu=_native_int8, default=_xla_int8)
+    return _xla_int8(x, w, scale)
+
+
+def _native_int8(x: jax.Array, w: jax.Array, scale: jax.Array) -> jax.Array:
+    return native.int8_matvec(x.astype(jnp.float32), w, scale)
+
+
+def _xla_int8(x: jax.Array, w: jax.Array, scale: jax.Array) -> jax.Array:
+    return _xla_matmul_f32(x, w.astype(x.dtype), transposed=True) * scale
+
+
 def flat_affine(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, transposed: bool = False) -> jax.Array:
     """(…, K) x (K, N) + bias (N) — or x times the transpose of kernel (N, K) — as one 2-D matmul
     accumulated in float32, the bias added to the float32 sum, output in x's dtype.
@@ -123,6 +148,12 @@ def _affine_bwd(transposed: bool, residuals, grad: jax.Array):
 _affine.defvjp(_affine_fwd, _affine_bwd)
 
 
+def int8_affine(x: jax.Array, matrix: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """x (…, K) times an int8 matrix (N, K) with row scales (N) (`matmul_int8`) + bias, in x's dtype."""
+    flat = matmul_int8(x.reshape(-1, x.shape[-1]), matrix, scale) + bias.astype(jnp.float32)
+    return flat.astype(x.dtype).reshape(x.shape[:-1] + (-1,))
+
+
 class Projection(nn.Module):
     """The last axes of x that the kernel's `in` axes name -> `features`, plus a bias.
 
@@ -148,11 +179,16 @@ class Projection(nn.Module):
             shape, axes = self.features + in_shape, out_axes + in_axes
         else:
             shape, axes = in_shape + self.features, in_axes + out_axes
-        kernel = self.param("kernel", normal_init(self.std, axes), shape, self.runtime.param_dtype)
         bias = self.param("bias", zeros_init(out_axes), self.features, self.runtime.param_dtype)
-        x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.runtime.dtype)
-        matrix = kernel.reshape((bias.size, -1) if transposed else (-1, bias.size))
-        flat = flat_affine(x.reshape(batch_shape + (-1,)), matrix, bias.reshape(-1), transposed=transposed)
+        x = x.reshape(batch_shape + (-1,)).astype(self.runtime.dtype)
+        if self.runtime.weight_format == "int8":
+            kernel = self.param("kernel", zeros_init(axes), shape, jnp.int8)
+            scale = self.param("kernel_scale", ones_init(out_axes), self.features, jnp.float32)
+            flat = int8_affine(x, kernel.reshape(bias.size, -1), scale.reshape(-1), bias.reshape(-1))
+        else:
+            kernel = self.param("kernel", normal_init(self.std, axes), shape, self.runtime.param_dtype)
+            matrix = kernel.astype(self.runtime.dtype).reshape((bias.size, -1) if transposed else (-1, bias.size))
+            flat = flat_affine(x, matrix, bias.reshape(-1), transposed=transposed)
         return flat.reshape(batch_shape + self.features)
 
 
@@ -183,7 +219,7 @@ def layer_norm(*, eps: float, runtime: Runtime, name: str | None = None) -> nn.L
         param_dtype=runtime.param_dtype,
         use_fast_variance=False,
         force_float32_reductions=True,
-        scale_init=nn.with_logical_partitioning(nn.initializers.ones_init(), (EMBED,)),
+        scale_init=ones_init((EMBED,)),
         bias_init=zeros_init((EMBED,)),
         name=name,
     )

@@ -7,6 +7,7 @@ between them (as big_vision keeps `load()` and scan/unscan beside each model).
 - `expected_shapes` / `check_params`: what `Emma(config)` initialises, and a refusal naming each
   parameter that differs.
 - `with_kernel_layout`: kernels moved between "in_out" and torch's "out_in" by logical axis name.
+- `quantize_weights`: the decoding step's matrices rounded to int8, a float32 scale per row.
 - `resize_vocabulary`: rows moved between vocabulary variants by token, as the original's
   `resize_token_embeddings` does for base -> variant.
 
@@ -163,6 +164,46 @@ def with_kernel_layout(model: Emma, params: Any, kernel_layout: str) -> tuple[Em
         return jnp.transpose(x, [source.index(name) for name in names])
 
     return target, jax.tree_util.tree_map_with_path(relayout, params)
+
+
+# --- int8 weights ---------------------------------------------------------------------------
+
+INT8_MAX = 127
+
+
+def _round_rows_to_int8(w: jax.Array, row_ndim: int) -> tuple[jax.Array, jax.Array]:
+    """w as int8 and a float32 scale for each index of its first `row_ndim` axes: max |row| / 127."""
+    w = jnp.asarray(w, jnp.float32)
+    largest = jnp.max(jnp.abs(w), axis=tuple(range(row_ndim, w.ndim)))
+    scale = jnp.where(largest > 0, largest / INT8_MAX, 1.0)
+    rounded = jnp.round(w / scale.reshape(scale.shape + (1,) * (w.ndim - row_ndim)))
+    return jnp.clip(rounded, -INT8_MAX, INT8_MAX).astype(jnp.int8), scale
+
+
+def quantize_weights(model: Emma, params: Mapping[str, Any]) -> tuple[Emma, dict[str, Any]]:
+    """`model` with `Runtime.weight_format` "int8", and float `params` (unboxed, "out_in") to match.
+
+    The matrices each decoding step reads, the decoder's projection kernels (N, K) but the
+    cross-attention keys' and values' and the word-embedding table (the LM head), are rounded
+    per output row n to int8, w[n] ≈ q[n] · scale[n] with scale[n] = max |w[n]| / 127, the
+    scale stored beside it (`kernel_scale`, `word_embeddings_scale`); the rest stays float.
+    """
+    if model.runtime.kernel_layout != "out_in":
+        raise ValueError(f'quantize_weights needs the "out_in" kernel layout (see with_kernel_layout), got {model.runtime.kernel_layout!r}')
+    target = model.clone(runtime=model.runtime.replace(weight_format="int8"))
+    shapes, flat = expected_shapes(target), flatten(params)
+    out = dict(flat)
+    for path, scale_shape in shapes.items():
+        if path.endswith("kernel_scale"):
+            matrix = path.removesuffix("_scale")
+        elif path == "word_embeddings_scale":
+            matrix = "word_embeddings/embedding"
+        else:
+            continue
+        if matrix not in flat:
+            raise ValueError(f"quantize_weights: parameter {matrix} is missing (see check_params)")
+        out[matrix], out[path] = _round_rows_to_int8(flat[matrix], len(scale_shape))
+    return target, unflatten(out)
 
 
 # --- vocabulary -----------------------------------------------------------------------------

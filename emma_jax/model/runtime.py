@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from emma_jax.model.attention import ATTENTION_CHOICES
 
 KERNEL_LAYOUTS = ("in_out", "out_in")  # kernel (*in, *features), or (*features, *in) as torch's Linear weight
+WEIGHT_FORMATS = ("float", "int8")  # int8: matrices rounded per output row, each with a float32 scale
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,12 +29,17 @@ class Runtime:
     remat: bool = False  # recompute each layer's activations in the backward pass
     attention_impl: str = "dense"  # encoder: "dense", "banded" (O(S·window), same result) or "auto" (by length)
     kernel_layout: str = "in_out"  # "out_in" (torch's) decodes faster on CPU: `params.with_kernel_layout`
+    weight_format: str = "float"  # "int8": the matrices each decoding step reads ("out_in"): `params.quantize_weights`
 
     def __post_init__(self):
         if self.attention_impl not in ATTENTION_CHOICES:
             raise ValueError(f"unknown attention impl {self.attention_impl!r}; expected one of {ATTENTION_CHOICES}")
         if self.kernel_layout not in KERNEL_LAYOUTS:
             raise ValueError(f"kernel_layout must be one of {KERNEL_LAYOUTS}, got {self.kernel_layout!r}")
+        if self.weight_format not in WEIGHT_FORMATS:
+            raise ValueError(f"weight_format must be one of {WEIGHT_FORMATS}, got {self.weight_format!r}")
+        if self.weight_format == "int8" and self.kernel_layout != "out_in":
+            raise ValueError('weight_format "int8" needs kernel_layout "out_in" (a scale per output row)')
         object.__setattr__(self, "dtype", jnp.dtype(self.dtype))
         object.__setattr__(self, "param_dtype", jnp.dtype(self.param_dtype))
 

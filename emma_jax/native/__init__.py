@@ -1,12 +1,13 @@
 """Native CPU kernels, compiled from source on first use and called through XLA's FFI.
 
-One kernel so far: `bf16_matvec`, a few bfloat16 rows times a bfloat16 matrix's transpose,
-which `layers.matmul_f32` uses for the decoding loop's projections (see bf16_matvec.cc and
-docs/benchmarks.md). The shared library is built with the C++ compiler found on the machine
-(`CXX`, else `c++`) against jaxlib's FFI headers, once per source and jaxlib version, into
+Two kernels for the decoding loop's projections, a few rows times a matrix's transpose (see
+matvec.cc and docs/benchmarks.md): `bf16_matvec` (bfloat16 by bfloat16), which
+`layers.matmul_f32` uses, and `int8_matvec` (float32 by int8 with a scale per matrix row),
+which `layers.matmul_int8` uses for int8 weights. The shared library is built with the C++
+compiler found on the machine (`CXX`, else `c++`) against jaxlib's FFI headers, once per source and jaxlib version, into
 `EMMA_JAX_NATIVE_CACHE` (default ~/.cache/emma_jax/native). Where there is no compiler, no x86-64
-CPU with AVX512-BF16, or `EMMA_JAX_NATIVE=0`, `bf16_matvec_available()` is False and callers keep
-XLA's own dots.
+CPU with AVX512-BF16 (AVX512-VNNI for int8), or `EMMA_JAX_NATIVE=0`, `bf16_matvec_available()`
+(`int8_matvec_available()`) is False and callers keep XLA's own dots.
 """
 
 from __future__ import annotations
@@ -26,9 +27,11 @@ import jax
 import jax.numpy as jnp
 import jaxlib
 
-_SOURCE = Path(__file__).with_name("bf16_matvec.cc")
-TARGET = "emma_bf16_matvec"  # the FFI target; jax.export must be told to allow it
-MAX_ROWS = 6  # rows of x up to which the kernel beats XLA:CPU's bf16 dot (6: 1.2x; 8: 0.82x)
+_SOURCE = Path(__file__).with_name("matvec.cc")
+TARGET = "emma_bf16_matvec"  # the FFI targets; jax.export must be told to allow them
+INT8_TARGET = "emma_int8_matvec"
+MAX_ROWS = 6  # rows of x up to which the bf16 kernel beats XLA:CPU's bf16 dot (6: 1.2x; 8: 0.82x)
+INT8_MAX_ROWS = 16  # rows the int8 kernel takes (at 16, 2.6x faster than XLA's dot of the converted matrix)
 _BUILD_TIMEOUT_S = 300
 logger = logging.getLogger(__name__)
 
@@ -63,19 +66,30 @@ def _build(source: Path, out_dir: Path) -> Path:
 
 
 @functools.cache
-def bf16_matvec_available() -> bool:
-    """Whether the bf16 matrix-vector kernel is built, loaded and registered with XLA:CPU."""
+def _library() -> ctypes.CDLL | None:
+    """The kernels' shared library, built if need be and its FFI targets registered; None where it cannot run."""
     if os.environ.get("EMMA_JAX_NATIVE", "1") == "0" or platform.machine() not in ("x86_64", "AMD64"):
-        return False
+        return None
     try:
         library = ctypes.CDLL(str(_build(_SOURCE, _cache_dir())))
     except OSError as error:
         logger.warning("emma_jax.native: keeping XLA's dots, the kernel did not build or load: %s", error)
-        return False
-    if not library.EmmaCpuHasAvx512Bf16():
-        return False
-    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(library.EmmaBf16MatVec), platform="cpu")
-    return True
+        return None
+    for target, handler in ((TARGET, library.EmmaBf16MatVec), (INT8_TARGET, library.EmmaInt8MatVec)):
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(handler), platform="cpu")
+    return library
+
+
+def bf16_matvec_available() -> bool:
+    """Whether the bf16 kernel is built, loaded and registered with XLA:CPU, on a CPU with AVX512-BF16."""
+    library = _library()
+    return library is not None and bool(library.EmmaCpuHasAvx512Bf16())
+
+
+def int8_matvec_available() -> bool:
+    """Whether the int8 kernel is built, loaded and registered with XLA:CPU, on a CPU with AVX512-VNNI."""
+    library = _library()
+    return library is not None and bool(library.EmmaCpuHasAvx512Vnni())
 
 
 def bf16_matvec(x: jax.Array, w: jax.Array) -> jax.Array:
@@ -85,3 +99,12 @@ def bf16_matvec(x: jax.Array, w: jax.Array) -> jax.Array:
     """
     out = jax.ShapeDtypeStruct((x.shape[0], w.shape[0]), jnp.float32)
     return jax.ffi.ffi_call(TARGET, out)(x, w)
+
+
+def int8_matvec(x: jax.Array, w: jax.Array, scale: jax.Array) -> jax.Array:
+    """(x (M, K) · w (N, K)ᵀ) · scale (N) in float32, for int8 `w` and float32 `x` and `scale`.
+
+    Call only where `int8_matvec_available()`; not differentiable.
+    """
+    out = jax.ShapeDtypeStruct((x.shape[0], w.shape[0]), jnp.float32)
+    return jax.ffi.ffi_call(INT8_TARGET, out)(x, w, scale)
