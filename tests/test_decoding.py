@@ -653,6 +653,13 @@ def test_int8_weights_round_each_step_matrix_per_row(tiny):
     assert "kernel_scale" not in prepared["decoder"]["layers_0"]["encoder_attn"]["v_proj"]
 
 
+def test_int8_weights_without_the_kernel_warn_that_they_are_slower(tiny, traced_with, caplog):
+    _, params, _ = tiny
+    with traced_with(native_kernel=False), caplog.at_level("WARNING", logger="emma_jax.evaluation.decoding"):
+        decoding.prepare(Emma(CONFIG), params, weight_format="int8")
+    assert "slower than float weights" in caplog.text
+
+
 def test_int8_weights_need_the_out_in_layout_and_a_known_format(tiny):
     _, params, _ = tiny
     with pytest.raises(ValueError, match='needs kernel_layout "out_in"'):

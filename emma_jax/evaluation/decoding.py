@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
@@ -33,13 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax.linen import meta
 
-from emma_jax import vocabulary
+from emma_jax import native, vocabulary
 from emma_jax.evaluation import programs
 from emma_jax.model import Emma
 from emma_jax.model.params import quantize_weights, with_kernel_layout
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _NEG_INF = -jnp.inf
+logger = logging.getLogger(__name__)
 _INITIAL_BEAM_SCORE = -1e9  # beams 1.. start here so the first step expands beam 0 only (HF)
 _SELF_CACHE_LEAVES = ("cached_key", "cached_value")
 _BATCHED_CACHE_LEAVES = _SELF_CACHE_LEAVES + ("cross_key", "cross_value")
@@ -590,6 +592,11 @@ def prepare(model: Emma, params: Mapping[str, Any], *, weight_format: str = "flo
     """
     model, params = with_kernel_layout(model, meta.unbox(params), "out_in")
     if weight_format == "int8":
+        if jax.default_backend() == "cpu" and not native.int8_matvec_available():
+            logger.warning(
+                "int8 weights without emma_jax.native's int8 kernel (no compiler or no AVX512-VNNI): "
+                "XLA converts every matrix in every step, slower than float weights"
+            )
         model, params = quantize_weights(model, params)
     elif weight_format != "float":
         raise ValueError(f'weight_format must be "float" or "int8", got {weight_format!r}')
