@@ -11,7 +11,8 @@ Prints the validation loss and each decoding evaluator's metrics as tables, and 
 `eval/<split>_step<N>_loss.json` (the loss per task), `eval/<split>_step<N>.json` (the metrics),
 `..._samples.txt` and `.html` (predictions beside their inputs; the HTML draws grounding boxes)
 and TensorBoard scalars under --workdir (default: the run's workdir). --num_beams, --max_length (decoder length, start token included), --min_length,
---length_penalty and --samples_per_task, when given, replace every decoding evaluator's setting.
+--length_penalty, --samples_per_task and --weight_format (int8: decode with int8 weights, to see
+what they change), when given, replace every decoding evaluator's setting.
 --tokenizer shows generation's ids as text (default: the run's; without one, ids are `#id`).
 """
 
@@ -34,9 +35,12 @@ _MAX_LENGTH = flags.DEFINE_integer("max_length", None, "Decoder length including
 _MIN_LENGTH = flags.DEFINE_integer("min_length", None, "Minimum decoder length (HF semantics).")
 _LENGTH_PENALTY = flags.DEFINE_float("length_penalty", None, "Beam score = sum log-prob / length ** penalty.")
 _SAMPLES = flags.DEFINE_integer("samples_per_task", None, "Predictions per task written to the samples file.")
+_WEIGHT_FORMAT = flags.DEFINE_enum(
+    "weight_format", None, ["float", "int8"], "Decode with float or int8 weights (model.runtime.WEIGHT_FORMATS)."
+)
 _TOKENIZER = flags.DEFINE_string("tokenizer", None, "Tokenizer path, to show text instead of ids.")
 _DECODING_FLAGS = {"num_beams": _NUM_BEAMS, "max_length": _MAX_LENGTH, "min_length": _MIN_LENGTH,
-                   "length_penalty": _LENGTH_PENALTY, "samples_per_task": _SAMPLES}  # fmt: skip
+                   "length_penalty": _LENGTH_PENALTY, "samples_per_task": _SAMPLES, "weight_format": _WEIGHT_FORMAT}  # fmt: skip
 flags.mark_flags_as_required(["config", "checkpoint"])
 
 
@@ -87,6 +91,7 @@ def main(argv) -> None:
             continue
         paths = evaluate.write_report(outcome.report, out_dir)
         settings = {k: getattr(evaluator.decoding, k) for k in ("max_length", "min_length", "num_beams")}
+        settings["weight_format"] = evaluator.weight_format
         print(f"\n{evaluator.name}: {outcome.report.num_examples} examples, decoding {settings}")
         print(evaluate.metrics_table(outcome.report))
         print("\n".join(f"{name}: {path}" for name, path in paths.items()))

@@ -666,7 +666,7 @@ def test_int8_weights_need_the_out_in_layout_and_a_known_format(tiny):
         Runtime(weight_format="int8")
     with pytest.raises(ValueError, match="weight_format must be one of"):
         Runtime(weight_format="int4")
-    with pytest.raises(ValueError, match='weight_format must be "float" or "int8"'):
+    with pytest.raises(ValueError, match=r"weight_format must be one of \('float', 'int8'\), got 'int4'"):
         decoding.prepare(Emma(CONFIG), params, weight_format="int4")
 
 

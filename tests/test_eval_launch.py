@@ -106,6 +106,17 @@ def test_launch_eval_writes_metrics_samples_and_tensorboard(tmp_path):
     assert set(loss["scalars"]) - {"val/loss"} == {f"val/loss/{task}" for task in written["counts"]}
 
 
+def test_launch_eval_decodes_with_int8_weights_when_asked(tmp_path):
+    """--weight_format=int8: every decoding evaluator runs decoding.prepare's int8 pair (the printed
+    settings say so) and scores the same examples as the float one."""
+    save_checkpoint(tmp_path, "emma-tiny")
+    result = run_launcher(f"--checkpoint={tmp_path}", "--weight_format=int8", f"--workdir={tmp_path / 'int8'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "'weight_format': 'int8'" in result.stdout
+    written = json.loads((tmp_path / "int8" / "eval" / "validation_step3.json").read_text())
+    assert written["num_examples"] == 12 and sum(written["counts"].values()) == 12
+
+
 def test_launch_eval_on_generated_instances_decodes_with_the_runs_tokenizer(tmp_path):
     """The generated source: the seven tasks' validation examples, text through a tokenizer
     smaller than the model's vocabulary (ids beyond it read as <unk>)."""

@@ -91,6 +91,8 @@ def test_a_dtc_run_scores_cr_ae_vg_in_the_loop(tmp_path):
         (lambda c: setattr(c.evals, "loss", {"kind": "loss", "num_beams": 2}), "unknown setting 'num_beams' for kind 'loss'"),
         (lambda c: setattr(c.evals, "dtc", evaluator("dtc")), "kind 'dtc' needs a DTC data.source"),
         (lambda c: setattr(c.evals, "generation", evaluator("generation", num_beams=-1)), "evals.generation.num_beams must be >= 0"),
+        (lambda c: setattr(c.evals, "generation", evaluator("generation", weight_format="int4")),
+         "evals.generation.weight_format must be one of ('float', 'int8'), got 'int4'"),
     ],
 )
 def test_bad_evaluator_entries_are_named(change, message):

@@ -38,6 +38,7 @@ from emma_jax import native, vocabulary
 from emma_jax.evaluation import programs
 from emma_jax.model import Emma
 from emma_jax.model.params import quantize_weights, with_kernel_layout
+from emma_jax.model.runtime import WEIGHT_FORMATS
 from emma_jax.model_inputs import ENCODER_INPUT_FIELDS
 
 _NEG_INF = -jnp.inf
@@ -599,7 +600,7 @@ def prepare(model: Emma, params: Mapping[str, Any], *, weight_format: str = "flo
             )
         model, params = quantize_weights(model, params)
     elif weight_format != "float":
-        raise ValueError(f'weight_format must be "float" or "int8", got {weight_format!r}')
+        raise ValueError(f"weight_format must be one of {WEIGHT_FORMATS}, got {weight_format!r}")
     return model, _matrices_in_compute_dtype(params, model.runtime.dtype)
 
 

@@ -113,9 +113,11 @@ def decode_batches(
     *,
     decode_text: TextDecoder = ids_to_text,
     references: Iterable[Sequence[Mapping[str, Any]]] | None = None,
+    weight_format: str = "float",
 ) -> list[DecodedExample]:
-    """Decode every batch and collect its real rows (filler rows, task_id -1, are skipped)."""
-    model, params = decoding.prepare(model, params)
+    """Decode every batch and collect its real rows (filler rows, task_id -1, are skipped), with
+    `decoding.prepare`'s pair in `weight_format`."""
+    model, params = decoding.prepare(model, params, weight_format=weight_format)
     examples = []
     batches = list(batches)
     per_batch = list(references) if references is not None else [None] * len(batches)
@@ -219,9 +221,10 @@ def evaluate(
     decode_text: TextDecoder = ids_to_text,
     references: Iterable[Sequence[Mapping[str, Any]]] | None = None,
     samples_per_task: int = 5,
+    weight_format: str = "float",
 ) -> EvalReport:
     """`decode_batches`, then `score`."""
-    examples = decode_batches(model, params, batches, config, decode_text=decode_text, references=references)
+    examples = decode_batches(model, params, batches, config, decode_text=decode_text, references=references, weight_format=weight_format)
     return score(examples, split=split, step=step, samples_per_task=samples_per_task)
 
 

@@ -114,12 +114,13 @@ class Generation:
     split: str
     samples_per_task: int
     to_host: Callable[[Any], Any]
+    weight_format: str = "float"  # decoding.prepare's
 
     def __call__(self, step: int, params: Any) -> Outcome:
         logger.info("step %d: %s: decoding %d validation batches", step, self.name, len(self.validation.batches))
         report = evaluate.evaluate(self.model, self.to_host(params), self.validation.batches, self.decoding, split=self.split,
                                    step=step, decode_text=self.decode_text, references=self.validation.references,
-                                   samples_per_task=self.samples_per_task)  # fmt: skip
+                                   samples_per_task=self.samples_per_task, weight_format=self.weight_format)  # fmt: skip
         return Outcome(report.scalars(), report)
 
 
@@ -138,10 +139,11 @@ class DtcGeneration:
     split: str
     samples_per_task: int
     to_host: Callable[[Any], Any]
+    weight_format: str = "float"  # decoding.prepare's
 
     def __call__(self, step: int, params: Any) -> Outcome:
         logger.info("step %d: %s: decoding %d validation instructions", step, self.name, len(self.examples))
-        model, prepared = decoding.prepare(self.model, self.to_host(params))
+        model, prepared = decoding.prepare(self.model, self.to_host(params), weight_format=self.weight_format)
 
         def generate(batch, prefix, allowed):
             return decoding.generate(model, prepared, batch, self.decoding, decoder_prefix=prefix, allowed_tokens=allowed).tokens
@@ -210,14 +212,14 @@ def make_evaluators(
             tokenizer = tokenizer or run_tokenizer(config, workdir)
             decode_text = evaluate.ids_to_text if tokenizer is None else evaluate.tokenizer_text_decoder(tokenizer)
             out.append(Generation(spec.name, model, decoding_config(config, spec), validation, decode_text, label,
-                                  spec.samples_per_task, placement.to_host))  # fmt: skip
+                                  spec.samples_per_task, placement.to_host, spec.weight_format))  # fmt: skip
         else:
             examples, dtc_tokenizer, collate_chunk = validation_examples(config, model.config, workdir)
             first_tokens = decoding.contextual_routing_first_tokens(token_id=dtc_tokenizer.token_to_id)
             allowed = decoding.allowed_token_mask(model.config.vocab_size, first_tokens)
             out.append(DtcGeneration(spec.name, model, decoding_config(config, spec), examples, collate_chunk,
                                      evaluate.tokenizer_text_decoder(dtc_tokenizer), allowed, config.train.batch_size, label,
-                                     spec.samples_per_task, placement.to_host))  # fmt: skip
+                                     spec.samples_per_task, placement.to_host, spec.weight_format))  # fmt: skip
     return out
 
 

@@ -21,6 +21,7 @@ from emma_jax.data.batch import DOWNSTREAM_TASK_NAMES, PRETRAINING_TASK_NAMES
 from emma_jax.data.tasks.downstream import downstream_settings
 from emma_jax.errors import RunError
 from emma_jax.model.attention import ATTENTION_CHOICES
+from emma_jax.model.runtime import WEIGHT_FORMATS
 from emma_jax.training.downstream_data import DOWNSTREAM_SOURCES
 from emma_jax.training.nlvr2_data import NLVR2_SOURCES, nlvr2_settings
 from emma_jax.training.optimizer import DECAY_MASKS, SCHEDULES, OptimizerConfig
@@ -51,6 +52,7 @@ class EvaluatorSpec:
     min_length: int = 0
     length_penalty: float = 1.0
     samples_per_task: int = 5  # predictions per task in eval/<label>_step<N>_samples.{txt,html}
+    weight_format: str = "float"  # "int8": decode with int8 weights (decoding.prepare), to see what it changes
 
     def label(self, split: str) -> str:
         """The split name its files and scalars carry: `split`, or `split-name` for an evaluator
@@ -92,6 +94,8 @@ def _evaluator_problems(config: ml_collections.ConfigDict) -> list[str]:
         for key in ("num_beams", "max_length", "min_length", "samples_per_task"):
             if entry.get(key, 0) < 0:
                 problems.append(f"{where}.{key} must be >= 0, got {entry[key]}")
+        if entry.get("weight_format", "float") not in WEIGHT_FORMATS:
+            problems.append(f"{where}.weight_format must be one of {WEIGHT_FORMATS}, got {entry['weight_format']!r}")
     return problems
 
 
