@@ -27,9 +27,9 @@ step per median time of a jitted matrix-vector product over that many float32 by
 occupy, and `roofline_int8_tokens_per_s` a quarter of them. Each batch-1 greedy case adds
 `of_roofline`, its loop's tokens/s over its weights' bound.
 
-`--weight_formats=float,int8` also times `decoding.prepare(..., weight_format="int8")`: every
-matrix rounded to int8 with a scale per row, its loop steps in emma_jax.native's int8 kernel
-(`native_int8_kernel_available`).
+`--weight_formats=float,int8` also times `decoding.prepare(..., weight_format="int8")`: the
+matrices each step reads rounded to int8 with a scale per row, the loop's products in
+emma_jax.native's int8 kernel (`native_int8_kernel_available`).
 """
 
 from __future__ import annotations

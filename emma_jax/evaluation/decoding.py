@@ -587,9 +587,10 @@ def prepare(model: Emma, params: Mapping[str, Any], *, weight_format: str = "flo
     compute dtype. XLA:CPU multiplies activations by a transposed kernel faster, most of all in
     bfloat16 (docs/benchmarks.md), and the once-per-call cast of `generate` is then a no-op.
     The pair computes what (model, params) computes, up to the order of float32 summation.
-    `weight_format="int8"` then rounds the matrices to int8 with a scale per row
-    (`params.quantize_weights`): half bfloat16's bytes per decoding step, and not the same
-    function: check its outputs on your own checkpoint (docs/benchmarks.md has ours).
+    `weight_format="int8"` then rounds the matrices each decoding step reads to int8 with a
+    scale per row (`params.quantize_weights`): half bfloat16's bytes per step, and not the same
+    function: check its outputs on your checkpoint (`launch/eval.py --weight_format=int8`;
+    docs/benchmarks.md has the golden weights').
     """
     model, params = with_kernel_layout(model, meta.unbox(params), "out_in")
     if weight_format == "int8":
