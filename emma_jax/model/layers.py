@@ -179,14 +179,16 @@ class Projection(nn.Module):
             shape, axes = self.features + in_shape, out_axes + in_axes
         else:
             shape, axes = in_shape + self.features, in_axes + out_axes
+        # The kernel is declared first: the order of `self.param` calls picks each one's init rng.
+        int8 = self.runtime.weight_format == "int8"
+        kernel_init = zeros_init(axes) if int8 else normal_init(self.std, axes)
+        kernel = self.param("kernel", kernel_init, shape, jnp.int8 if int8 else self.runtime.param_dtype)
         bias = self.param("bias", zeros_init(out_axes), self.features, self.runtime.param_dtype)
         x = x.reshape(batch_shape + (-1,)).astype(self.runtime.dtype)
-        if self.runtime.weight_format == "int8":
-            kernel = self.param("kernel", zeros_init(axes), shape, jnp.int8)
+        if int8:
             scale = self.param("kernel_scale", ones_init(out_axes), self.features, jnp.float32)
             flat = int8_affine(x, kernel.reshape(bias.size, -1), scale.reshape(-1), bias.reshape(-1))
         else:
-            kernel = self.param("kernel", normal_init(self.std, axes), shape, self.runtime.param_dtype)
             matrix = kernel.astype(self.runtime.dtype).reshape((bias.size, -1) if transposed else (-1, bias.size))
             flat = flat_affine(x, matrix, bias.reshape(-1), transposed=transposed)
         return flat.reshape(batch_shape + self.features)
