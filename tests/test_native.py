@@ -139,7 +139,8 @@ def test_matmul_int8_native_and_xla_paths_agree(traced_with):
 
     many = jnp.tile(x, (native.INT8_MAX_ROWS // 4 + 1, 1))
     assert "custom_call" not in jax.jit(layers.matmul_int8).lower(many, w, scale).as_text()
-    np.testing.assert_allclose(product(True), product(False), rtol=2e-3, atol=2e-3 * np.abs(product(False)).max())
+    native_product, xla_product = product(True), product(False)
+    np.testing.assert_allclose(native_product, xla_product, rtol=2e-3, atol=2e-3 * np.abs(xla_product).max())
 
 
 def _available_in_subprocess(tmp_path, **env) -> subprocess.CompletedProcess:

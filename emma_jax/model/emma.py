@@ -29,7 +29,7 @@ from emma_jax.model.layers import (
     ones_init,
     read_rows_bitwise,
     zeros_init,
-)  # fmt: skip
+)
 from emma_jax.model.runtime import Runtime
 
 

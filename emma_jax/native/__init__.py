@@ -80,12 +80,14 @@ def _library() -> ctypes.CDLL | None:
     return library
 
 
+@functools.cache
 def bf16_matvec_available() -> bool:
     """Whether the bf16 kernel is built, loaded and registered with XLA:CPU, on a CPU with AVX512-BF16."""
     library = _library()
     return library is not None and bool(library.EmmaCpuHasAvx512Bf16())
 
 
+@functools.cache
 def int8_matvec_available() -> bool:
     """Whether the int8 kernel is built, loaded and registered with XLA:CPU, on a CPU with AVX512-VNNI."""
     library = _library()
